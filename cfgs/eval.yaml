@@ -11,6 +11,7 @@ video: false
 task: null  # evaluate on another task with the same observation and action shapes
 device: auto
 seed: 0
+meta_tasks: 0  # meta-RL checkpoints: tasks per split (0 = all), one meta-episode each, all rollouts reported
 viz: false  # also write <run>/viz/: closest_pairs.png, saliency.png, latent_pca.png, viz.json
 viz_episodes: 2
 viz_pairs: 4

@@ -1,9 +1,12 @@
-# python train.py [task=dmc/reacher_hard] [aux=srl|dbc|mico|simsr|none] [agent=drqv2] [key=value ...]
+# python train.py [task=dmc/reacher_hard] [aux=srl|dbc|mico|simsr|none] [agent=drqv2|drm] [key=value ...]
+# meta-RL: python train.py task=gridworld/7 meta.rollouts=4 belief=gru|set|gmm [imagine=ldm|sdvt]
 defaults:
   - train_schema
   - agent: drqv2
   - aux: srl
   - task: dmc/reacher_hard
+  - belief: none
+  - imagine: none
   - _self_
   - override hydra/job_logging: none
   - override hydra/hydra_logging: none

@@ -5,12 +5,14 @@ import contextlib
 import ctypes
 import math
 import platform
+from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from srl.belief import make_learner
 from srl.config import AgentConfig, DynamicsConfig, TaskConfig
 from srl.dynamics import LatentDynamics
 from srl.losses import make_aux
@@ -64,14 +66,22 @@ class DrQV2Agent:
     """Encoder + actor + twin critic; the aux loss trains the encoder and critic trunk with the critic loss."""
 
     def __init__(self, obs_shape: tuple[int, ...], action_dim: int, cfg: AgentConfig, aux_cfg, task: TaskConfig,
-                 dynamics_cfg: DynamicsConfig, device: torch.device, precision: str = "fp32"):
+                 dynamics_cfg: DynamicsConfig, device: torch.device, precision: str = "fp32",
+                 belief_cfg: Any = None, imagine_cfg: Any = None):
         self.cfg, self.task, self.device, self.action_dim = cfg, task, device, action_dim
         self.precision = precision
         self.encoder = Encoder(obs_shape[0], obs_shape[-1]).to(device)
         repr_dim = self.encoder.repr_dim
-        self.actor = Actor(repr_dim, action_dim, cfg.feature_dim, cfg.hidden_dim).to(device)
-        self.critic = Critic(repr_dim, action_dim, cfg.feature_dim, cfg.hidden_dim).to(device)
-        self.critic_target = Critic(repr_dim, action_dim, cfg.feature_dim, cfg.hidden_dim).to(device)
+        # Meta-RL: the belief of SPEC §6 (None for belief=none); its context widens the actor and critic inputs.
+        self.belief = (make_learner(belief_cfg, imagine_cfg or {"name": "none"}, cfg.feature_dim, action_dim,
+                                    task.suite) if belief_cfg is not None else None)
+        if self.belief is not None:
+            self.belief.to(device)
+        self.context_dim = self.belief.context_dim if self.belief is not None else 0
+        self.actor = Actor(repr_dim, action_dim, cfg.feature_dim, cfg.hidden_dim, self.context_dim).to(device)
+        self.critic = Critic(repr_dim, action_dim, cfg.feature_dim, cfg.hidden_dim, self.context_dim).to(device)
+        self.critic_target = Critic(repr_dim, action_dim, cfg.feature_dim, cfg.hidden_dim,
+                                    self.context_dim).to(device)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.online = OnlineLatent(self.encoder, self.critic.trunk)
@@ -88,6 +98,7 @@ class DrQV2Agent:
         self.aux_opt = make_adam(aux_params, cfg.lr) if aux_params else None
         self.dynamics_opt = (make_adam(self.dynamics.parameters(), dynamics_cfg.lr)
                              if self.dynamics is not None else None)
+        self.belief_opt = make_adam(self.belief.parameters(), belief_cfg.lr) if self.belief is not None else None
         self.skipped_updates = 0  # updates dropped because a loss or gradient was not finite
 
     # What the replay must return for this agent (T-step sequences, future observations).
@@ -106,15 +117,23 @@ class DrQV2Agent:
         return linear_schedule(self.task.stddev_init, self.task.stddev_final, self.task.stddev_duration, step)
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray, step: int, eval_mode: bool) -> np.ndarray:
-        """Policy mean in eval mode; a sample (uniform during the first num_expl_steps) otherwise."""
+    def act(self, obs: np.ndarray, step: int, eval_mode: bool, context: Tensor | None = None) -> np.ndarray:
+        """Policy mean in eval mode; a sample (uniform during the first num_expl_steps) otherwise.
+
+        `context` (1, C) is the belief's policy input (BeliefLearner.reset/observe) when the agent has one.
+        """
         if not eval_mode and step < self.cfg.num_expl_steps:
             return np.random.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)
         obs_t = torch.as_tensor(obs, device=self.device).unsqueeze(0)
         with self.autocast():
-            dist = self.actor(self.encoder(obs_t), self.stddev(step))
+            dist = self.actor(self.encoder(obs_t), self.stddev(step), context)
         action = dist.mean if eval_mode else dist.sample(clip=None)
         return action[0].float().cpu().numpy()
+
+    @torch.no_grad()
+    def latent(self, obs: np.ndarray) -> Tensor:
+        """z (1, feature_dim) of one observation: what the belief head reads."""
+        return self._encode(torch.as_tensor(obs, device=self.device).unsqueeze(0))
 
     def update(self, batch: dict[str, Tensor], step: int, log: bool = False) -> dict[str, float]:
         """One DrQ-v2 update (critic + aux, dynamics, actor, target); metrics only when `log`."""
@@ -132,27 +151,36 @@ class DrQV2Agent:
             b, t = seq_next_obs.shape[:2]
             seq_next_obs = random_shift(seq_next_obs.flatten(0, 1)).unflatten(0, (b, t))
         seq_reward = batch.get("seq_reward")
+        context = next_context = belief = None
+        if self.belief is not None:
+            belief = self.belief.policy_context(batch, self._encode)
+            context, next_context, reward = belief.context, belief.next_context, belief.reward
 
         # One autocast region for the critic and aux losses: a weight is cast to bf16 once per region.
         with self.autocast():
             h = self.encoder(obs)
             with torch.no_grad():
                 h_next = self.encoder(next_obs)
-                target_q = reward + discount * self.next_value(h_next, std, step)
+                target_q = reward + discount * self.next_value(h_next, std, step, next_context)
             z = self.critic.trunk(h)
-            q1, q2 = self.critic.heads(z, action)
+            q1, q2 = self.critic.heads(z, action, context)
             critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
             z_bar = z.detach()
             ctx = AuxContext(
                 z=z.float(), z_bar=z_bar.float(), obs=obs, action=action,
-                reward=seq_reward[:, :1] if seq_reward is not None else reward,
+                reward=seq_reward[:, :1] if seq_reward is not None else batch["reward"],
                 seq_action=batch.get("seq_action"), seq_reward=seq_reward, seq_mask=batch.get("seq_mask"),
                 seq_next_obs=seq_next_obs if self.aux.seq_obs else None, encode=self._encode, dynamics=self.dynamics, gamma=self.task.discount)
             aux_loss, aux_metrics = self.aux(ctx)
         loss = critic_loss + self.aux_coef * aux_loss.float()
-
         opts = [self.encoder_opt, self.critic_opt] + ([self.aux_opt] if self.aux_opt else [])
         params = [*self.encoder.parameters(), *self.critic.parameters(), *self.aux.parameters()]
+        if belief is not None:
+            # One step: the ELBO reaches only the head and decoder (its latents are sg); without a decoder the
+            # critic loss reaches the head through the context.
+            loss = loss + belief.loss
+            opts.append(self.belief_opt)
+            params += list(self.belief.parameters())
         if not self._step(loss, opts, params):
             return {"skipped_updates": float(self.skipped_updates)} if log else {}
 
@@ -165,18 +193,19 @@ class DrQV2Agent:
                 metrics["dynamics_loss"] = dyn_loss.item()
 
         h = h.detach()
+        context = context.detach() if context is not None else None
         with self.autocast():
-            dist = self.actor(h, std)
+            dist = self.actor(h, std, context)
             policy_action = dist.sample(clip=self.cfg.stddev_clip)
             with torch.no_grad():  # the critic trunk's input is detached: no path from it to the actor
                 z_policy = self.critic.trunk(h)
-            pq1, pq2 = self.critic.heads(z_policy, policy_action)
+            pq1, pq2 = self.critic.heads(z_policy, policy_action, context)
         actor_loss = -torch.min(pq1, pq2).mean()
         self._step(actor_loss, [self.actor_opt], list(self.actor.parameters()))
 
         soft_update(self.critic, self.critic_target, self.cfg.critic_target_tau)
         self.aux.after_update()
-        self.after_update(h, action, step, metrics if log else None)
+        self.after_update(h, action, step, metrics if log else None, context)
 
         if log:
             metrics.update(critic_loss=critic_loss.item(), actor_loss=actor_loss.item(),
@@ -185,15 +214,18 @@ class DrQV2Agent:
                            aux_loss=aux_loss.item(), skipped_updates=float(self.skipped_updates))
             metrics.update({f"aux/{k}": float(v) for k, v in aux_metrics.items()})
             metrics.update({f"latent/{k}": v for k, v in latent_diagnostics(z_bar.float()).items()})
+            if belief is not None:
+                metrics.update({f"belief/{k}": float(v) for k, v in belief.metrics.items()})
         return metrics
 
-    def next_value(self, h_next: Tensor, std: float, step: int) -> Tensor:
+    def next_value(self, h_next: Tensor, std: float, step: int, context: Tensor | None = None) -> Tensor:
         """Bootstrap value of s_{t+n} (no grad): min of the target critics at a' ~ π(s_{t+n}). DrM mixes in V."""
-        next_action = self.actor(h_next, std).sample(clip=self.cfg.stddev_clip)
-        target_q1, target_q2 = self.critic_target(h_next, next_action)
+        next_action = self.actor(h_next, std, context).sample(clip=self.cfg.stddev_clip)
+        target_q1, target_q2 = self.critic_target(h_next, next_action, context)
         return torch.min(target_q1, target_q2)
 
-    def after_update(self, h: Tensor, action: Tensor, step: int, metrics: dict[str, float] | None) -> None:
+    def after_update(self, h: Tensor, action: Tensor, step: int, metrics: dict[str, float] | None,
+                     context: Tensor | None = None) -> None:
         """Hook for agent variants (DrM: value network, dormant ratio, perturbation); adds to `metrics` if given."""
 
     @torch.no_grad()
@@ -229,6 +261,8 @@ class DrQV2Agent:
                 "critic_target": self.critic_target, "aux": self.aux}
         if self.dynamics is not None:
             mods["dynamics"] = self.dynamics
+        if self.belief is not None:
+            mods["belief"] = self.belief
         return mods
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
@@ -237,6 +271,8 @@ class DrQV2Agent:
             opts["aux_opt"] = self.aux_opt
         if self.dynamics_opt is not None:
             opts["dynamics_opt"] = self.dynamics_opt
+        if self.belief_opt is not None:
+            opts["belief_opt"] = self.belief_opt
         return opts
 
     def state_dict(self) -> dict:

@@ -91,7 +91,12 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[object, str]:
     else:
         text = composed
     try:
-        return config_from_yaml(text), text
+        config = config_from_yaml(text)
+        if config.is_meta:
+            from srl.tasks import make_family
+
+            make_family(config.task.name, config.seed)  # meta-RL needs a task family: fail before anything runs
+        return config, text
     except (ValueError, OmegaConfBaseException) as e:
         raise UserError(str(e).strip()) from e
 
@@ -154,7 +159,10 @@ def evaluate(cfg: DictConfig) -> dict:
         agent = make_agent(train_cfg, obs_shape, action_dim)
         load_agent_state(agent, payload, payload["config"], path)
         video = path.parent / "videos" / f"eval_{path.stem}.mp4" if cfg.video else None
-        summary = run_episodes(env, agent, cfg.episodes, payload["step"], video)
+        if train_cfg.is_meta:
+            summary = evaluate_meta(env, agent, train_cfg, cfg, payload["step"], video)
+        else:
+            summary = run_episodes(env, agent, cfg.episodes, payload["step"], video)
         if cfg.viz:
             from srl.visualize import visualize
 
@@ -172,4 +180,23 @@ def evaluate(cfg: DictConfig) -> dict:
     tmp = path.parent / ".eval.json.tmp"
     tmp.write_text(text + "\n")
     os.replace(tmp, path.parent / "eval.json")
+    return summary
+
+
+def evaluate_meta(env, agent, train_cfg, cfg, step: int, video: Path | None) -> dict:
+    """Meta-RL checkpoint: per split, the return/success of each rollout index and the tasks never solved."""
+    from srl.evaluate import run_meta_episodes
+    from srl.tasks import make_family
+    from srl.trainer import eval_tasks
+
+    family = make_family(train_cfg.task.name, train_cfg.seed)
+    summary = {"rollouts": train_cfg.meta.rollouts}
+    for split in ("train", "test"):
+        tasks = eval_tasks(family, split, cfg.meta_tasks)
+        summary[split] = run_meta_episodes(env, agent, tasks, train_cfg.meta.rollouts, step,
+                                           video if split == "test" else None)
+    # The last rollout is the headline (LDM, SDVT): what the agent does once it has explored.
+    summary["episode_reward"] = summary["test"]["return"][-1]
+    if "success" in summary["test"]:
+        summary["success_rate"] = summary["test"]["success"][-1]
     return summary

@@ -153,6 +153,24 @@ class DynamicsConfig:
 
 
 @dataclass
+class MetaConfig:
+    """Meta-episodes (SPEC §6): N rollouts of the task's horizon on one task of the family `task.name`."""
+
+    rollouts: int = 0  # N; 0 = single-task training (belief and imagine need N > 0)
+    batch: int = 16  # meta-episodes per update whose prefixes give the beliefs (and the ELBO batch)
+    window: int = 0  # transitions of a meta-episode encoded per update; 0 = all of it
+    burn_in: int = 0  # of a window that starts mid-meta-episode: steps that only warm the belief up
+    eval_tasks: int = 0  # tasks per split at each evaluation (evenly spaced over the pool); 0 = all
+
+    def __post_init__(self) -> None:
+        for key in ("rollouts", "window", "burn_in", "eval_tasks"):
+            _check(getattr(self, key) >= 0, f"meta.{key}", getattr(self, key), "zero or positive")
+        _check(self.batch > 0, "meta.batch", self.batch, "a positive integer")
+        _check(self.window == 0 or self.burn_in < self.window, "meta.burn_in", self.burn_in,
+               f"smaller than meta.window ({self.window})")
+
+
+@dataclass
 class WandbConfig:
     mode: str = "disabled"  # disabled | offline | online
     project: str = "srl"
@@ -169,6 +187,8 @@ class TrainConfig:
     agent: Any = MISSING
     aux: Any = MISSING
     task: Any = MISSING
+    belief: Any = MISSING
+    imagine: Any = MISSING
     seed: int = 1
     device: str = "auto"  # auto = cuda when available, else cpu
     precision: str = "fp32"  # fp32 | bf16 (autocast for convs and matmuls)
@@ -181,6 +201,7 @@ class TrainConfig:
     resume: Optional[str] = None  # a run directory to continue
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    meta: MetaConfig = field(default_factory=MetaConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     wandb: WandbConfig = field(default_factory=WandbConfig)
 
@@ -196,6 +217,15 @@ class TrainConfig:
         batch = getattr(self.agent, "batch_size", 0)
         _check(self.replay.capacity >= batch, "replay.capacity", self.replay.capacity,
                f"at least agent.batch_size ({batch})")
+        for group in ("belief", "imagine"):
+            name = getattr(getattr(self, group), "name", "none")
+            _check(name == "none" or self.meta.rollouts > 0, group, name,
+                   "none unless meta-episodes are on: add meta.rollouts=N (e.g. 4) with a task family such as "
+                   "task=gridworld/7")
+
+    @property
+    def is_meta(self) -> bool:
+        return self.meta.rollouts > 0
 
     @property
     def frames(self) -> int:
@@ -209,7 +239,7 @@ def register_configs(extra_tasks: tuple[str, ...] = ()) -> None:
     """Store every schema and task preset in Hydra's ConfigStore (task presets come from cfgs/suites/)."""
     from hydra.core.config_store import ConfigStore
 
-    from srl import losses
+    from srl import belief, losses
     from srl.envs.registry import task_names, task_preset
 
     cs = ConfigStore.instance()
@@ -217,6 +247,7 @@ def register_configs(extra_tasks: tuple[str, ...] = ()) -> None:
     for name, schema in AGENT_SCHEMAS.items():
         cs.store(group="agent", name=f"{name}_schema", node=schema)
     losses.register_configs(cs)
+    belief.register_configs(cs)
     for name in dict.fromkeys([*task_names(), *extra_tasks]):
         suite, task = name.split("/", 1)
         cs.store(group=f"task/{suite}", name=task, node=TaskConfig(**task_preset(name)))
@@ -226,14 +257,20 @@ def config_from_yaml(text: str) -> TrainConfig:
     """Rebuild a validated TrainConfig from the resolved YAML a run directory or checkpoint carries."""
     from omegaconf import OmegaConf
 
-    from srl import losses
+    from srl import belief, losses
 
     raw = OmegaConf.create(text)
     agent_schema = AGENT_SCHEMAS[raw.agent.name]
     aux_schema = losses.REGISTRY[raw.aux.name][0]
-    typed = OmegaConf.merge(OmegaConf.structured(TrainConfig(agent=agent_schema(), aux=aux_schema(),
-                                                             task=TaskConfig(name=raw.task.name))), raw)
-    return OmegaConf.to_object(typed)
+    # Runs from before meta-RL carry no belief/imagine groups: they are `none`.
+    belief_schema = belief.REGISTRY[raw.get("belief", {}).get("name", "none")][0]
+    imagine_schema = belief.IMAGINERS[raw.get("imagine", {}).get("name", "none")][0]
+    # From the classes, not instances: building a TrainConfig would validate the schemas' defaults together.
+    typed = OmegaConf.structured(TrainConfig)
+    for key, schema in (("agent", agent_schema), ("aux", aux_schema), ("task", TaskConfig), ("belief", belief_schema),
+                        ("imagine", imagine_schema)):
+        typed[key] = OmegaConf.structured(schema)
+    return OmegaConf.to_object(OmegaConf.merge(typed, raw))
 
 
 @dataclass
@@ -244,6 +281,7 @@ class EvalConfig:
     task: Optional[str] = None
     device: str = "auto"
     seed: int = 0
+    meta_tasks: int = 0  # meta-RL checkpoints: tasks per split, one meta-episode each (0 = every task)
     viz: bool = False  # also write <run>/viz/: closest latent pairs, saliency, latent PCA (srl/visualize.py)
     viz_episodes: int = 2  # policy-mean episodes whose states the visuals use
     viz_pairs: int = 4  # closest pairs shown
@@ -252,6 +290,7 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         _check(self.episodes > 0, "episodes", self.episodes, "a positive integer")
+        _check(self.meta_tasks >= 0, "meta_tasks", self.meta_tasks, "zero or positive")
         for key in ("viz_episodes", "viz_pairs", "viz_saliency"):
             _check(getattr(self, key) > 0, key, getattr(self, key), "a positive integer")
         _check(self.viz_min_gap is None or self.viz_min_gap > 0, "viz_min_gap", self.viz_min_gap,

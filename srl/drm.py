@@ -3,13 +3,14 @@ from __future__ import annotations
 
 import copy
 import math
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from srl.agent import DrQV2Agent
 from srl.config import DrMConfig, DynamicsConfig, TaskConfig
-from srl.nets import mlp, orthogonal_init, trunk
+from srl.nets import mlp, orthogonal_init, trunk, with_context
 
 
 def sigmoid(x: float) -> float:
@@ -66,14 +67,14 @@ def expectile_loss(pred: Tensor, target: Tensor, expectile: float) -> Tensor:
 class ValueNetwork(nn.Module):
     """V(s) on sg(encoder features): its own trunk (the critic's shape) and a 1024-1024 MLP head."""
 
-    def __init__(self, repr_dim: int, feature_dim: int, hidden_dim: int):
+    def __init__(self, repr_dim: int, feature_dim: int, hidden_dim: int, context_dim: int = 0):
         super().__init__()
         self.trunk = trunk(repr_dim, feature_dim)
-        self.head = mlp(feature_dim, hidden_dim, 1)
+        self.head = mlp(feature_dim + context_dim, hidden_dim, 1)
         self.apply(orthogonal_init)
 
-    def forward(self, h: Tensor) -> Tensor:
-        return self.head(self.trunk(h))
+    def forward(self, h: Tensor, context: Tensor | None = None) -> Tensor:
+        return self.head(with_context(self.trunk(h), context))
 
 
 class DrMAgent(DrQV2Agent):
@@ -82,9 +83,12 @@ class DrMAgent(DrQV2Agent):
     cfg: DrMConfig
 
     def __init__(self, obs_shape: tuple[int, ...], action_dim: int, cfg: DrMConfig, aux_cfg, task: TaskConfig,
-                 dynamics_cfg: DynamicsConfig, device: torch.device, precision: str = "fp32"):
-        super().__init__(obs_shape, action_dim, cfg, aux_cfg, task, dynamics_cfg, device, precision)
-        self.value = ValueNetwork(self.encoder.repr_dim, cfg.feature_dim, cfg.hidden_dim).to(device)
+                 dynamics_cfg: DynamicsConfig, device: torch.device, precision: str = "fp32",
+                 belief_cfg: Any = None, imagine_cfg: Any = None):
+        super().__init__(obs_shape, action_dim, cfg, aux_cfg, task, dynamics_cfg, device, precision, belief_cfg,
+                         imagine_cfg)
+        self.value = ValueNetwork(self.encoder.repr_dim, cfg.feature_dim, cfg.hidden_dim,
+                                  self.context_dim).to(device)
         self.value_opt = torch.optim.Adam(self.value.parameters(), lr=cfg.lr)
         self.dormant = 1.0  # β before the first measurement: fully dormant, so maximal σ and λ ≈ 0 (as DrM)
         self.awaken_step: int | None = None  # first step after num_expl_steps with β < target_dormant_ratio
@@ -112,10 +116,11 @@ class DrMAgent(DrQV2Agent):
         cfg = self.cfg
         return min(max(1.0 - cfg.perturb_rate * self.dormant, cfg.min_perturb_factor), cfg.max_perturb_factor)
 
-    def next_value(self, h_next: Tensor, std: float, step: int) -> Tensor:
+    def next_value(self, h_next: Tensor, std: float, step: int, context: Tensor | None = None) -> Tensor:
         """λ·V(s') + (1 − λ)·min Q'(s', π(s'))."""
         lam = self.target_mix()
-        return lam * self.value(h_next).float() + (1.0 - lam) * super().next_value(h_next, std, step)
+        return (lam * self.value(h_next, context).float()
+                + (1.0 - lam) * super().next_value(h_next, std, step, context))
 
     def set_dormant_ratio(self, beta: float, step: int) -> None:
         """Record a measured β; the first β below target after the uniform-exploration phase awakens the schedule."""
@@ -134,20 +139,22 @@ class DrMAgent(DrQV2Agent):
         for opt in (self.actor_opt, self.critic_opt, self.value_opt):
             opt.state.clear()
 
-    def after_update(self, h: Tensor, action: Tensor, step: int, metrics: dict[str, float] | None) -> None:
+    def after_update(self, h: Tensor, action: Tensor, step: int, metrics: dict[str, float] | None,
+                     context: Tensor | None = None) -> None:
         """Fit V, measure β every dormant_every updates (and before a perturbation), perturb when due."""
         cfg = self.cfg
         with torch.no_grad(), self.autocast():
-            target = torch.min(*self.critic_target(h, action))
+            target = torch.min(*self.critic_target(h, action, context))
         with self.autocast():
-            value = self.value(h).float()
+            value = self.value(h, context).float()
         value_loss = expectile_loss(value, target, cfg.expectile)
         self._step(value_loss, [self.value_opt], list(self.value.parameters()))
 
         perturb_due = step // cfg.perturb_every > self.perturbs
         if perturb_due or self.updates % cfg.dormant_every == 0:
             with self.autocast():  # σ = 1.0 is a placeholder: the Linear outputs do not depend on it
-                self.set_dormant_ratio(dormant_ratio(self.actor, h, 1.0, threshold=cfg.dormant_threshold), step)
+                self.set_dormant_ratio(dormant_ratio(self.actor, h, 1.0, context,
+                                                     threshold=cfg.dormant_threshold), step)
         self.updates += 1
         alpha = self.perturb_factor()
         if perturb_due:

@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import torch
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int = 20, scale: int = 3) -> None:
@@ -44,4 +45,52 @@ def run_episodes(env, agent, num_episodes: int, step: int, video_path: Path | No
                "episode_reward_max": float(np.max(returns)), "episode_length": float(np.mean(lengths))}
     if has_success:
         summary["success_rate"] = float(np.mean(successes))
+    return summary
+
+
+def run_meta_episodes(env, agent, tasks: list, rollouts: int, step: int, video_path: Path | None = None) -> dict:
+    """One meta-episode of `rollouts` rollouts per task with the policy mean; the belief resets per task.
+
+    Returns per rollout index k (lists of length N): the mean "return" (and "success" where the suite defines
+    it) over tasks; "length" the mean rollout length; "never_solved" the tasks no rollout succeeded on (a
+    positive return where there is no success flag); "tasks" the count. Video: the first task's meta-episode.
+    """
+    belief = agent.belief
+    returns = np.zeros((len(tasks), rollouts))
+    successes = np.zeros((len(tasks), rollouts), bool)
+    lengths, has_success = [], False
+    frames = [] if video_path is not None else None
+    for i, task in enumerate(tasks):
+        env.unwrapped.set_task(task.params)
+        state, context = belief.reset(agent.device) if belief is not None else (None, None)
+        for k in range(rollouts):
+            obs, info = env.reset()
+            z = agent.latent(obs) if belief is not None else None
+            if frames is not None and i == 0:
+                frames.append(obs[-3:])
+            done, length = False, 0
+            while not done:
+                action = agent.act(obs, step, eval_mode=True, context=context)
+                obs, reward, terminated, truncated, info = env.step(action)
+                if belief is not None:
+                    z_next = agent.latent(obs)
+                    action_t = torch.as_tensor(action, device=agent.device).unsqueeze(0)
+                    state, context = belief.observe(state, z, action_t, reward, z_next)
+                    z = z_next
+                returns[i, k] += float(reward)
+                length += 1
+                done = terminated or truncated
+                if "success" in info:
+                    has_success = True
+                    successes[i, k] |= bool(info["success"])
+                if frames is not None and i == 0:
+                    frames.append(obs[-3:])
+            lengths.append(length)
+    if frames:
+        write_video(video_path, frames)
+    solved = successes.any(1) if has_success else (returns > 0).any(1)
+    summary = {"tasks": len(tasks), "return": returns.mean(0).tolist(), "length": float(np.mean(lengths)),
+               "never_solved": int((~solved).sum())}
+    if has_success:
+        summary["success"] = successes.mean(0).tolist()
     return summary

@@ -131,31 +131,40 @@ class TruncatedNormal(torch.distributions.Normal):
 
 
 class Actor(nn.Module):
-    def __init__(self, repr_dim: int, action_dim: int, feature_dim: int, hidden_dim: int):
+    """π(a | s[, c]): trunk(h), with the context c (a belief, SPEC §6) concatenated to its output when context_dim > 0."""
+
+    def __init__(self, repr_dim: int, action_dim: int, feature_dim: int, hidden_dim: int, context_dim: int = 0):
         super().__init__()
         self.trunk = trunk(repr_dim, feature_dim)
-        self.policy = mlp(feature_dim, hidden_dim, action_dim)
+        self.policy = mlp(feature_dim + context_dim, hidden_dim, action_dim)
         self.apply(orthogonal_init)
 
-    def forward(self, h: Tensor, std: float) -> TruncatedNormal:
-        mu = torch.tanh(self.policy(self.trunk(h))).float()
+    def forward(self, h: Tensor, std: float, context: Tensor | None = None) -> TruncatedNormal:
+        mu = torch.tanh(self.policy(with_context(self.trunk(h), context))).float()
         return TruncatedNormal(mu, torch.full_like(mu, std))
 
 
 class Critic(nn.Module):
-    def __init__(self, repr_dim: int, action_dim: int, feature_dim: int, hidden_dim: int):
+    """Twin Q(s[, c], a) on one trunk; the context joins the trunk output z before the action does."""
+
+    def __init__(self, repr_dim: int, action_dim: int, feature_dim: int, hidden_dim: int, context_dim: int = 0):
         super().__init__()
         self.trunk = trunk(repr_dim, feature_dim)
-        self.q1 = mlp(feature_dim + action_dim, hidden_dim, 1)
-        self.q2 = mlp(feature_dim + action_dim, hidden_dim, 1)
+        self.q1 = mlp(feature_dim + context_dim + action_dim, hidden_dim, 1)
+        self.q2 = mlp(feature_dim + context_dim + action_dim, hidden_dim, 1)
         self.apply(orthogonal_init)
 
-    def heads(self, z: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
-        za = torch.cat([z, action.to(z.dtype)], dim=-1)
+    def heads(self, z: Tensor, action: Tensor, context: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        za = torch.cat([with_context(z, context), action.to(z.dtype)], dim=-1)
         return self.q1(za).float(), self.q2(za).float()
 
-    def forward(self, h: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
-        return self.heads(self.trunk(h), action)
+    def forward(self, h: Tensor, action: Tensor, context: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        return self.heads(self.trunk(h), action, context)
+
+
+def with_context(z: Tensor, context: Tensor | None) -> Tensor:
+    """[z, c] (B, F + C) in z's dtype, or z itself without a context."""
+    return z if context is None else torch.cat([z, context.to(z.dtype)], dim=-1)
 
 
 class OnlineLatent(nn.Module):

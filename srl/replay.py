@@ -24,7 +24,7 @@ import warnings
 import zipfile
 from collections import deque
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 import torch
@@ -32,6 +32,8 @@ import torch
 _EPISODE_FILE = re.compile(r"^(\d{8})_(\d+)\.npz$")
 # Fields that sample() turns into n-step quantities; every other per-transition field is returned as is at t.
 _NSTEP_FIELDS = ("reward", "discount")
+# Per-transition fields of meta-RL replays: the task, the meta-episode, the rollout in it, the step in it.
+META_FIELDS = {"task_id": np.int32, "meta_id": np.int64, "rollout": np.int32, "meta_step": np.int32}
 
 
 def _file_name(index: int, length: int) -> str:
@@ -43,7 +45,7 @@ class ReplayBuffer:
 
     def __init__(self, capacity: int, frame_shape: tuple[int, ...], action_dim: int, frame_stack: int,
                  nstep: int, discount: float, seq_len: int = 0, seq_obs: int = 0,
-                 save_dir: str | os.PathLike | None = None) -> None:
+                 save_dir: str | os.PathLike | None = None, meta: bool = False) -> None:
         if capacity <= 0 or action_dim <= 0 or frame_stack <= 0 or nstep <= 0:
             raise ValueError("capacity, action_dim, frame_stack and nstep must be positive")
         if not 0 <= seq_obs <= seq_len:
@@ -66,6 +68,10 @@ class ReplayBuffer:
             "reward": np.empty(self.num_slots, np.float32),
             "discount": np.empty(self.num_slots, np.float32),
         }
+        # Meta-RL (SPEC §6): each rollout is one episode of the ring; these tie rollouts into meta-episodes.
+        self.meta = meta
+        if meta:
+            self._fields.update({name: np.empty(self.num_slots, dtype) for name, dtype in META_FIELDS.items()})
         self._episodes: deque[tuple[int, int, int]] = deque()  # (episode index, first slot, length), oldest first
         self._num_transitions = 0
         self._head = 0  # slot where the next episode starts
@@ -89,13 +95,21 @@ class ReplayBuffer:
             raise RuntimeError("add_first() inside an unfinished episode: call end_episode() first")
         self._pending = {"frame": [self._checked_frame(frame)], **{name: [] for name in self._fields}}
 
-    def add(self, action: np.ndarray, reward: float, discount: float, frame: np.ndarray) -> None:
-        """Append one transition: the action taken, its reward, discount (0 on termination) and the new frame."""
+    def add(self, action: np.ndarray, reward: float, discount: float, frame: np.ndarray, **meta: int) -> None:
+        """Append one transition: the action taken, its reward, discount (0 on termination) and the new frame.
+
+        A meta replay also needs task_id, meta_id, rollout and meta_step (the transitions before this one in its
+        meta-episode).
+        """
         if self._pending is None:
             raise RuntimeError("add() before add_first()")
+        if self.meta and set(meta) != set(META_FIELDS) or not self.meta and meta:
+            raise ValueError(f"add() takes {sorted(META_FIELDS) if self.meta else 'no'} meta fields, got {sorted(meta)}")
         self._pending["action"].append(np.asarray(action, np.float32).reshape(self.action_dim))
         self._pending["reward"].append(reward)
         self._pending["discount"].append(discount)
+        for name, value in meta.items():
+            self._pending[name].append(value)
         self._pending["frame"].append(self._checked_frame(frame))
 
     def discard_episode(self) -> None:
@@ -134,15 +148,21 @@ class ReplayBuffer:
         with self._lock:
             while self._episodes and (self._num_transitions + length > self.capacity
                                       or self._num_slots_used + length + 1 > self.num_slots):
-                old_index, _, old_length = self._episodes.popleft()
-                self._num_transitions -= old_length
-                evicted.append((old_index, old_length))
+                evicted.append(self._evict_oldest())
+            # A meta-episode whose first rollouts are gone has no true prefix for its belief: it goes whole.
+            while self.meta and self._episodes and self._fields["rollout"][self._episodes[0][1]] != 0:
+                evicted.append(self._evict_oldest())
             self._write(episode, (self._head + np.arange(length + 1)) % self.num_slots)
             self._episodes.append((index, self._head, length))
             self._num_transitions += length
             self._head = (self._head + length + 1) % self.num_slots
             self._rebuild_tables()
         return evicted
+
+    def _evict_oldest(self) -> tuple[int, int]:
+        old_index, _, old_length = self._episodes.popleft()
+        self._num_transitions -= old_length
+        return old_index, old_length
 
     def _write(self, episode: dict[str, np.ndarray], slots: np.ndarray) -> None:
         self._frames[slots] = episode["frame"]
@@ -155,6 +175,13 @@ class ReplayBuffer:
         self._starts = np.array([start for _, start, _ in self._episodes], np.int64)
         self._lengths = np.array([length for _, _, length in self._episodes], np.int64)
         self._ends = np.cumsum(self._lengths)  # transition count up to and including each episode
+        if self.meta:
+            # A meta-episode is a run of consecutive episodes with one meta_id and rollouts 0, 1, 2, ...
+            rollout, meta_id = self._fields["rollout"][self._starts], self._fields["meta_id"][self._starts]
+            new = np.ones(len(rollout), bool)
+            new[1:] = (rollout[1:] == 0) | (meta_id[1:] != meta_id[:-1]) | (rollout[1:] != rollout[:-1] + 1)
+            self._meta_first = np.flatnonzero(new)  # (num meta-episodes,) position of each one's first episode
+            self._meta_count = np.diff(np.append(self._meta_first, len(rollout)))  # its number of rollouts
 
     # ---------------------------------------------------------------- size
     def __len__(self) -> int:
@@ -174,6 +201,12 @@ class ReplayBuffer:
         per_slot = sum(array.nbytes for array in (self._frames, *self._fields.values())) // self.num_slots
         return self._num_slots_used * per_slot
 
+    def max_meta_id(self) -> int:
+        """The largest meta-episode id stored (-1 when none)."""
+        if not self.meta or not self._episodes:
+            return -1
+        return int(self._fields["meta_id"][self._starts].max())
+
     # ---------------------------------------------------------------- sampling
     def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """A batch of transitions drawn uniformly over all stored ones (keys and shapes: docs/INTERFACES.md).
@@ -189,31 +222,107 @@ class ReplayBuffer:
                 raise ValueError("sample() before any episode was completed")
             u = rng.integers(0, self._num_transitions, size=batch_size)
             episode = np.searchsorted(self._ends, u, side="right")
-            start, length = self._starts[episode], self._lengths[episode]  # (B,)
-            t = u - (self._ends[episode] - length)  # (B,) position of the transition in its episode
-            batch = {"obs": self._stack(start, t)}
-            for name, array in self._fields.items():
-                if name not in _NSTEP_FIELDS:
-                    batch[name] = array[(start + t) % self.num_slots]
+            t = u - (self._ends[episode] - self._lengths[episode])  # (B,) position of the transition in its episode
+            return self._transitions(episode, t)[0]
 
-            inside, slot = self._window(start, length, t, self.nstep)  # (B, n)
-            # γ d_{t+i} inside the episode and 1 beyond it, so the running product stops at the episode end.
-            step = np.where(inside, self.discount * self._fields["discount"][slot], 1.0)
-            after = np.cumprod(step, axis=1)  # (B, n): γ^{i+1} Π_{j<=i} d_{t+j}
-            before = np.concatenate([np.ones((batch_size, 1)), after[:, :-1]], axis=1)
-            reward = (inside * before * self._fields["reward"][slot]).sum(1, keepdims=True)
-            batch["reward"] = reward.astype(np.float32)
-            batch["discount"] = after[:, -1:].astype(np.float32)
-            batch["next_obs"] = self._stack(start, t + inside.sum(1))
+    def _transitions(self, episode: np.ndarray, t: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        """The batch of transitions t of episodes (positions in the ring's episode list), both (B,), with
+        (steps m used by the n-step target (B,), weight (B, n) of r_{t+i} in the n-step reward)."""
+        batch_size = len(t)
+        start, length = self._starts[episode], self._lengths[episode]  # (B,)
+        batch = {"obs": self._stack(start, t)}
+        for name, array in self._fields.items():
+            if name not in _NSTEP_FIELDS:
+                batch[name] = array[(start + t) % self.num_slots]
 
-            if self.seq_len:
-                inside, slot = self._window(start, length, t, self.seq_len)  # (B, T)
-                batch["seq_action"] = self._fields["action"][slot]
-                batch["seq_reward"] = self._fields["reward"][slot]
-                batch["seq_mask"] = inside.astype(np.float32)
-            if self.seq_obs:
-                pos = np.minimum(t[:, None] + 1 + np.arange(self.seq_obs), length[:, None])  # (B, T')
-                batch["seq_next_obs"] = self._stack(start, pos)
+        inside, slot = self._window(start, length, t, self.nstep)  # (B, n)
+        # γ d_{t+i} inside the episode and 1 beyond it, so the running product stops at the episode end.
+        step = np.where(inside, self.discount * self._fields["discount"][slot], 1.0)
+        after = np.cumprod(step, axis=1)  # (B, n): γ^{i+1} Π_{j<=i} d_{t+j}
+        before = np.concatenate([np.ones((batch_size, 1)), after[:, :-1]], axis=1)
+        weight = inside * before
+        batch["reward"] = (weight * self._fields["reward"][slot]).sum(1, keepdims=True).astype(np.float32)
+        batch["discount"] = after[:, -1:].astype(np.float32)
+        steps = inside.sum(1)
+        batch["next_obs"] = self._stack(start, t + steps)
+
+        if self.seq_len:
+            inside, slot = self._window(start, length, t, self.seq_len)  # (B, T)
+            batch["seq_action"] = self._fields["action"][slot]
+            batch["seq_reward"] = self._fields["reward"][slot]
+            batch["seq_mask"] = inside.astype(np.float32)
+        if self.seq_obs:
+            pos = np.minimum(t[:, None] + 1 + np.arange(self.seq_obs), length[:, None])  # (B, T')
+            batch["seq_next_obs"] = self._stack(start, pos)
+        return batch, steps, weight.astype(np.float32)
+
+    def sample_meta(self, num_meta: int, batch_size: int, rng: np.random.Generator, window: int = 0,
+                    burn_in: int = 0) -> dict[str, np.ndarray]:
+        """M meta-episodes (their whole prefixes, for beliefs and the ELBO) and B transitions drawn from them.
+
+        Meta-episodes are drawn uniformly (distinct while there are enough); each transition picks one of the M,
+        then a transition in it. A meta-episode longer than `window` transitions (window > 0) is cut to a random
+        window whose belief starts from the prior; transitions are then drawn after its first burn_in steps
+        (unless it starts at step 0) and at least nstep before its end (unless it ends the meta-episode).
+        Keys besides sample()'s (W = longest window, F = its frames, L + number of rollouts in it):
+          meta_obs (M, F, k*C, H, W) uint8 stacked obs of every frame; meta_z (M, W) frame of z_t (z_{t+1} is the
+          next frame); meta_action (M, W, A); meta_reward (M, W); meta_mask (M, W); meta_task (M,);
+          meta_row (B,) which meta-episode; prefix (B,) transitions before it in its window (belief index) and
+          next_prefix (B,) the same for next_obs; nstep_index, nstep_weight (B, n): reward = Σ_i weight_i ·
+          meta_reward[meta_row, nstep_index_i] (the n-step sum, for relabelled rewards).
+        """
+        if not self.meta:
+            raise ValueError("sample_meta() needs a replay built with meta=True")
+        with self._lock:
+            num = len(self._meta_first)
+            if num == 0:
+                raise ValueError("sample_meta() before any episode was completed")
+            chosen = rng.choice(num, size=num_meta, replace=num < num_meta)
+            rows = []  # per meta-episode: frame (episode, pos) arrays, transition (episode, t, frame) arrays, range
+            for m in chosen:
+                episodes = np.arange(self._meta_first[m], self._meta_first[m] + self._meta_count[m])
+                lengths = self._lengths[episodes]
+                frame_episode = np.repeat(episodes, lengths + 1)
+                frame_pos = np.arange(len(frame_episode)) - np.repeat(np.cumsum(lengths + 1) - lengths - 1,
+                                                                      lengths + 1)
+                is_transition = frame_pos < np.repeat(lengths, lengths + 1)  # not an episode's last frame
+                trans_frame = np.flatnonzero(is_transition)  # (L,) frame of z_t of each transition
+                total = len(trans_frame)
+                j0 = int(rng.integers(0, total - window + 1)) if 0 < window < total else 0
+                j1 = min(total, j0 + window) if window else total
+                lo = j0 + (burn_in if j0 > 0 else 0)
+                hi = j1 if j1 == total else max(j1 - self.nstep + 1, lo + 1)
+                first, last = trans_frame[j0], trans_frame[j1 - 1] + 1  # frames the window's transitions touch
+                rows.append((frame_episode[first:last + 1], frame_pos[first:last + 1],
+                             frame_episode[trans_frame[j0:j1]], frame_pos[trans_frame[j0:j1]],
+                             trans_frame[j0:j1] - first, lo - j0, hi - j0))
+            num_frames = max(len(r[0]) for r in rows)
+            width = max(len(r[2]) for r in rows)
+            pad = lambda x, n: np.concatenate([x, np.repeat(x[-1:], n - len(x))])  # noqa: E731
+            frame_episode = np.stack([pad(r[0], num_frames) for r in rows])  # (M, F)
+            frame_pos = np.stack([pad(r[1], num_frames) for r in rows])
+            trans_episode = np.stack([pad(r[2], width) for r in rows])  # (M, W)
+            trans_pos = np.stack([pad(r[3], width) for r in rows])
+            meta_z = np.stack([pad(r[4], width) for r in rows])
+            sizes = np.array([len(r[2]) for r in rows])
+            mask = np.arange(width) < sizes[:, None]
+            trans_slot = (self._starts[trans_episode] + trans_pos) % self.num_slots
+            batch_meta = {
+                "meta_obs": self._stack(self._starts[frame_episode], frame_pos),
+                "meta_z": meta_z, "meta_action": self._fields["action"][trans_slot],
+                "meta_reward": self._fields["reward"][trans_slot] * mask, "meta_mask": mask.astype(np.float32),
+                "meta_task": self._fields["task_id"][trans_slot[:, 0]],
+            }
+
+            row = rng.integers(0, num_meta, size=batch_size)  # (B,)
+            lo = np.array([r[5] for r in rows])[row]
+            hi = np.array([r[6] for r in rows])[row]
+            prefix = lo + (rng.random(batch_size) * (hi - lo)).astype(np.int64)
+            batch, steps, weight = self._transitions(trans_episode[row, prefix], trans_pos[row, prefix])
+            batch.update(batch_meta)
+            batch.update(meta_row=row, prefix=prefix, next_prefix=prefix + steps,
+                         nstep_index=np.minimum(prefix[:, None] + np.arange(self.nstep), sizes[row, None] - 1),
+                         nstep_weight=weight)
         return batch
 
     def _window(self, start: np.ndarray, length: np.ndarray, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -226,7 +335,7 @@ class ReplayBuffer:
     def _stack(self, start: np.ndarray, pos: np.ndarray) -> np.ndarray:
         """Frame stacks ending at episode positions pos (B, ...) -> uint8 (B, ..., k*C, H, W), newest last."""
         frame_pos = np.maximum(pos[..., None] + np.arange(1 - self.frame_stack, 1), 0)  # (B, ..., k)
-        start = start.reshape(start.shape + (1,) * (frame_pos.ndim - 1))
+        start = start.reshape(start.shape + (1,) * (frame_pos.ndim - start.ndim))
         frames = self._frames[(start + frame_pos) % self.num_slots]  # (B, ..., k, C, H, W)
         return frames.reshape(*pos.shape, -1, *self.frame_shape[1:])
 
@@ -317,6 +426,10 @@ class ReplayBuffer:
                 transitions += length
             self._episodes.extend(reversed(loaded))
             self._num_transitions = transitions
+            # The oldest loaded meta-episode may be missing its first rollouts (they did not fit): drop it.
+            while self.meta and self._episodes and self._fields["rollout"][self._episodes[0][1]] != 0:
+                self._evict_oldest()
+                loaded.pop()
             self._head = 0
             self._rebuild_tables()
         return len(loaded)
@@ -326,20 +439,21 @@ class ReplayLoader:
     """Samples batches ahead in a daemon thread; next() gives a dict of torch tensors on `device`."""
 
     def __init__(self, replay: ReplayBuffer, batch_size: int, seed: int, device: str | torch.device,
-                 prefetch: int = 2) -> None:
+                 prefetch: int = 2, sample: Callable[[np.random.Generator], dict[str, np.ndarray]] | None = None) -> None:
         self.device = torch.device(device)
         self._cuda = self.device.type == "cuda"
         self._queue: queue.Queue = queue.Queue(maxsize=prefetch)
         self._stop = threading.Event()
         self._error: Exception | None = None
-        self._thread = threading.Thread(target=self._work, args=(replay, batch_size, np.random.default_rng(seed)),
+        sample = sample or (lambda rng: replay.sample(batch_size, rng))  # or e.g. replay.sample_meta
+        self._thread = threading.Thread(target=self._work, args=(sample, np.random.default_rng(seed)),
                                         name="replay-loader", daemon=True)
         self._thread.start()
 
-    def _work(self, replay: ReplayBuffer, batch_size: int, rng: np.random.Generator) -> None:
+    def _work(self, sample: Callable[[np.random.Generator], dict[str, np.ndarray]], rng: np.random.Generator) -> None:
         try:
             while not self._stop.is_set():
-                batch = {key: torch.from_numpy(value) for key, value in replay.sample(batch_size, rng).items()}
+                batch = {key: torch.from_numpy(value) for key, value in sample(rng).items()}
                 if self._cuda:
                     batch = {key: value.pin_memory() for key, value in batch.items()}
                 self._put(batch)

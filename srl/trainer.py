@@ -17,9 +17,10 @@ from srl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_che
 from srl.config import TrainConfig
 from srl.drm import DrMAgent
 from srl.envs import make_env
-from srl.evaluate import run_episodes
+from srl.evaluate import run_episodes, run_meta_episodes
 from srl.logger import Logger
 from srl.replay import ReplayBuffer, ReplayLoader
+from srl.tasks import Task, TaskFamily, make_family
 
 MAX_ENV_FAULTS_IN_A_ROW = 3
 CHECKPOINT = "checkpoint.pt"
@@ -30,8 +31,31 @@ AGENTS: dict[str, type[DrQV2Agent]] = {"drqv2": DrQV2Agent, "drm": DrMAgent}
 
 
 def make_agent(cfg: TrainConfig, obs_shape: tuple[int, ...], action_dim: int) -> DrQV2Agent:
+    belief = cfg.belief if cfg.is_meta and cfg.belief.name != "none" else None
     return AGENTS[cfg.agent.name](obs_shape, action_dim, cfg.agent, cfg.aux, cfg.task, cfg.dynamics,
-                                  resolve_device(cfg.device), cfg.precision)
+                                  resolve_device(cfg.device), cfg.precision, belief, cfg.imagine)
+
+
+def eval_tasks(family: TaskFamily, split: str, count: int) -> list[Task]:
+    """`count` tasks of a split evenly spaced over its pool (all of them for 0): the same ones at every eval."""
+    pool = family.tasks(split)
+    if count == 0 or count >= len(pool):
+        return pool
+    return [pool[i] for i in np.linspace(0, len(pool) - 1, count).round().astype(int)]
+
+
+def meta_eval_row(summary: dict[str, dict], rollouts: int) -> dict[str, float]:
+    """eval.csv columns of a meta-RL eval: the headline (test, last rollout) as episode_reward/success_rate."""
+    row = {"episode_reward": summary["test"]["return"][-1], "episode_length": summary["test"]["length"]}
+    if "success" in summary["test"]:
+        row["success_rate"] = summary["test"]["success"][-1]
+    for split in ("train", "test"):
+        for k in range(rollouts):
+            row[f"{split}_return_r{k + 1}"] = summary[split]["return"][k]
+            if "success" in summary[split]:
+                row[f"{split}_success_r{k + 1}"] = summary[split]["success"][k]
+        row[f"{split}_never_solved"] = summary[split]["never_solved"]
+    return row
 
 
 def check_compatible(payload: dict, obs_shape: tuple[int, ...], action_dim: int, path: Path) -> None:
@@ -109,7 +133,14 @@ class Trainer:
         self.replay = ReplayBuffer(cfg.replay.capacity, (3, *self.obs_shape[1:]),
                                    self.action_dim, cfg.task.frame_stack, cfg.agent.nstep, cfg.task.discount,
                                    seq_len=self.agent.seq_len, seq_obs=self.agent.seq_obs,
-                                   save_dir=run_dir / "replay" if cfg.replay.save else None)
+                                   save_dir=run_dir / "replay" if cfg.replay.save else None, meta=cfg.is_meta)
+        # Meta-RL (SPEC §6): training tasks of the family, N rollouts each; the belief resets per meta-episode.
+        self.family = make_family(cfg.task.name, cfg.seed) if cfg.is_meta else None
+        self.meta_episode = 0  # id of the meta-episode being collected
+        self.rollout = 0  # index of the current rollout in it
+        self.meta_step = 0  # transitions so far in it
+        self.meta_task: Task | None = None
+        self.belief_state = self.context = self.z = None
         self.step = self.episode = 0
         self.elapsed = 0.0  # training seconds before this process (resumed runs)
         self.last_eval_step = -1
@@ -165,11 +196,14 @@ class Trainer:
         self.env_faults = int(payload.get("env_faults", 0))  # faults.csv numbering continues across resumes
         self.elapsed = payload["elapsed"]
         set_rng_state(payload["rng"])
+        self.meta_episode = int(payload.get("meta_episode", 0))
         if self.replay.save_dir is not None:
             self.replay.load()
             # Reliability fix: episodes evicted just before a crash could delete them no longer fit; without this
             # they stayed on disk forever, outside the buffer.
             self.replay.delete_files_older_than_loaded()
+            # Rollouts stored after the checkpoint keep their meta-episode ids: new ids start after them.
+            self.meta_episode = max(self.meta_episode, self.replay.max_meta_id() + 1)
         tqdm.write(f"resumed from {payload['path']} at frame {self.frame} (episode {self.episode}, "
                    f"{len(self.replay)} transitions in the replay)")
 
@@ -177,7 +211,8 @@ class Trainer:
         payload = {"agent": self.agent.state_dict(), "step": self.step, "episode": self.episode,
                    "frame": self.frame, "elapsed": self.elapsed + time.time() - self.start_time,
                    "rng": rng_state(), "config": self.config_yaml, "task": self.cfg.task.name,
-                   "obs_shape": list(self.obs_shape), "action_dim": self.action_dim, "env_faults": self.env_faults}
+                   "obs_shape": list(self.obs_shape), "action_dim": self.action_dim, "env_faults": self.env_faults,
+                   "meta_episode": self.meta_episode}
         latest = self.run_dir / CHECKPOINT
         tmp = self.run_dir / f".{CHECKPOINT}.new"
         save_checkpoint(tmp, payload)
@@ -191,12 +226,22 @@ class Trainer:
     def evaluate(self) -> None:
         video = (self.run_dir / "videos" / f"eval_{self.frame}.mp4") if self.cfg.save_video else None
         self.last_eval_step = self.step
-        summary = run_episodes(self.eval_env, self.agent, self.cfg.num_eval_episodes, self.step, video)
+        if self.family is not None:
+            # Meta-RL: one meta-episode per evaluation task of each split; num_eval_episodes caps nothing here.
+            meta = self.cfg.meta
+            summary = {split: run_meta_episodes(self.eval_env, self.agent,
+                                                eval_tasks(self.family, split, meta.eval_tasks), meta.rollouts,
+                                                self.step, video if split == "test" else None)
+                       for split in ("train", "test")}
+            summary = meta_eval_row(summary, meta.rollouts)
+        else:
+            summary = run_episodes(self.eval_env, self.agent, self.cfg.num_eval_episodes, self.step, video)
         row = {"frame": self.frame, "step": self.step, "episode": self.episode,
                "episode_reward": summary["episode_reward"], "episode_length": summary["episode_length"],
                "total_time": self._total_time()}
         if "success_rate" in summary:
             row["success_rate"] = summary["success_rate"]
+        row.update({k: v for k, v in summary.items() if k.startswith(("train_", "test_"))})
         self.logger.log("eval", row)
         tqdm.write(f"| eval  | F: {self.frame:>8} | S: {self.step:>7} | E: {self.episode:>5} "
                    f"| R: {summary['episode_reward']:8.2f}" +
@@ -227,17 +272,16 @@ class Trainer:
         consecutive_skips, last_skipped = 0, self.agent.skipped_updates
         updates = 0
         bar = tqdm(total=total_frames, initial=self.frame, unit="frame", dynamic_ncols=True, smoothing=0.05)
-        obs, info = self.env.reset(seed=cfg.seed + self.episode)
-        self.replay.add_first(obs[-3:])
+        obs = self._begin_episode(seed=cfg.seed + self.episode)
         ep_reward, ep_length, ep_success, ep_start = 0.0, 0, False, time.time()
         try:
             while self.frame < total_frames:
-                action = self.agent.act(obs, self.step, eval_mode=False)
+                action = self.agent.act(obs, self.step, eval_mode=False, context=self.context)
                 if self.step >= seed_steps and self.step % cfg.agent.update_every_steps == 0 \
                         and self.replay.num_episodes > 0:
                     if self.loader is None:
                         self.loader = ReplayLoader(self.replay, cfg.agent.batch_size, cfg.seed + self.step,
-                                                   self.agent.device, cfg.replay.prefetch)
+                                                   self.agent.device, cfg.replay.prefetch, self._sampler())
                     log = updates % cfg.log_every_updates == 0
                     metrics = self.agent.update(next(self.loader), self.step, log=log)
                     updates += 1
@@ -255,7 +299,7 @@ class Trainer:
                     ep_reward, ep_length, ep_success, ep_start = 0.0, 0, False, time.time()
                     continue
                 self.env_faults_in_a_row = 0
-                self.replay.add(action, reward, 0.0 if terminated else 1.0, obs[-3:])
+                self._store_transition(action, reward, 0.0 if terminated else 1.0, obs)
                 self.step += 1
                 bar.update(repeat)
                 ep_reward += float(reward)
@@ -271,6 +315,10 @@ class Trainer:
                        "total_time": self._total_time()}
                 if "success" in info:
                     row["success"] = float(ep_success)
+                if self.family is not None:
+                    row.update(meta_episode=self.meta_episode, rollout=self.rollout, task_id=self.meta_task.id)
+                    self.rollout = (self.rollout + 1) % cfg.meta.rollouts
+                    self.meta_episode += int(self.rollout == 0)
                 self.logger.log("train", row)
                 if pending:
                     self.logger.log("update", {"frame": self.frame, "step": self.step,
@@ -278,18 +326,18 @@ class Trainer:
                     pending.clear()
                 tqdm.write(f"| train | F: {self.frame:>8} | S: {self.step:>7} | E: {self.episode:>5} "
                            f"| R: {ep_reward:8.2f} | FPS: {fps:6.1f} | buffer: {len(self.replay)}")
-                if self.step >= next_eval and cfg.num_eval_episodes > 0:
+                # Meta-RL: evaluations and checkpoints wait for the meta-episode to end.
+                boundary = self.rollout == 0
+                if boundary and self.step >= next_eval and cfg.num_eval_episodes > 0:
                     self.evaluate()
                     next_eval = (self.step // eval_every + 1) * eval_every
-                if self.step >= next_ckpt:
+                if boundary and self.step >= next_ckpt:
                     self.save()
                     next_ckpt = (self.step // ckpt_every + 1) * ckpt_every
                 try:
-                    obs, info = self.env.reset()
+                    obs = self._begin_episode()
                 except Exception as error:  # a reset can fail like a step: same recovery
                     obs = self._recover_env(error)
-                else:
-                    self.replay.add_first(obs[-3:])
                 ep_reward, ep_length, ep_success, ep_start = 0.0, 0, False, time.time()
             if cfg.num_eval_episodes > 0 and self.step != self.last_eval_step:
                 self.evaluate()
@@ -320,14 +368,52 @@ class Trainer:
                 self.env.close()
             except Exception:  # a broken simulator may fail to close as well; it is replaced anyway
                 pass
+            if self.family is not None:  # the meta-episode is abandoned; its stored rollouts stay a valid prefix
+                self.meta_episode += int(self.rollout > 0)
+                self.rollout = 0
             try:
                 self.env = make_env(self.cfg.task, self.cfg.render, self.cfg.seed + 1000 * self.env_faults)
-                obs, _ = self.env.reset()
+                return self._begin_episode()
             except Exception as rebuild_error:
                 error = rebuild_error
-                continue
-            self.replay.add_first(obs[-3:])
-            return obs
+
+    def _begin_episode(self, seed: int | None = None) -> np.ndarray:
+        """Reset the env and start an episode in the replay; first, at a meta-episode start, draw its task."""
+        belief = self.agent.belief
+        if self.family is not None and self.rollout == 0:
+            self.meta_step = 0
+            rng = np.random.default_rng([self.cfg.seed, self.meta_episode])
+            self.meta_task = self.family.sample("train", rng)
+            self.env.unwrapped.set_task(self.meta_task.params)
+            if belief is not None:
+                self.belief_state, self.context = belief.reset(self.agent.device)
+        obs, _ = self.env.reset(seed=seed)
+        self.replay.add_first(obs[-3:])
+        if belief is not None:
+            self.z = self.agent.latent(obs)
+        return obs
+
+    def _store_transition(self, action: np.ndarray, reward: float, discount: float, obs: np.ndarray) -> None:
+        """Into the replay (with the meta-episode fields) and, for a belief agent, into the running belief."""
+        if self.family is None:
+            self.replay.add(action, reward, discount, obs[-3:])
+            return
+        self.replay.add(action, reward, discount, obs[-3:], task_id=self.meta_task.id, meta_id=self.meta_episode,
+                        rollout=self.rollout, meta_step=self.meta_step)
+        self.meta_step += 1
+        belief = self.agent.belief
+        if belief is not None:
+            z_next = self.agent.latent(obs)
+            action_t = torch.as_tensor(action, device=self.agent.device).unsqueeze(0)
+            self.belief_state, self.context = belief.observe(self.belief_state, self.z, action_t, reward, z_next)
+            self.z = z_next
+
+    def _sampler(self):
+        """What the loader thread draws: plain transitions, or meta-episodes and transitions in them (beliefs)."""
+        cfg, batch = self.cfg, self.cfg.agent.batch_size
+        if self.agent.belief is None:
+            return None
+        return lambda rng: self.replay.sample_meta(cfg.meta.batch, batch, rng, cfg.meta.window, cfg.meta.burn_in)
 
     def close(self) -> None:
         if self.loader is not None:

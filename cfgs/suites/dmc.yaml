@@ -70,3 +70,8 @@ tasks:
   walker_stand: {difficulty: easy}
   walker_walk: {difficulty: easy}
   walker_run: {difficulty: medium}
+# Meta-RL task envs (srl/tasks.py families; env.unwrapped.set_task(task.params) picks the task, from the next
+# reset). Valid task names, listed apart from `tasks` (which is exactly dm_control's task list).
+meta_tasks:
+  cheetah_vel: {difficulty: medium}  # cheetah body (the run task's physics), reward -|v - v*| per sim step
+  reacher_goal: {difficulty: easy}  # reacher_easy's target size, the target at the task's hidden (x, y)

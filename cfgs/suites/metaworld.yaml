@@ -65,3 +65,9 @@ tasks:
   sweep: {}
   window-open: {}
   window-close: {}
+# Meta-RL task envs (srl/tasks.py MetaWorldTasks; env.unwrapped.set_task(task.params) picks env and goal
+# variation, from the next reset). "<task>" stands for every name in `tasks` (ml1-pick-place, ...); a pattern
+# entry's settings apply over that task's own.
+meta_tasks:
+  ml1-<task>: {}  # metaworld.ML1(<task>-v3): 50 train / 50 test goal variations
+  ml10: {}  # metaworld.ML10: 10 train / 5 test envs, 50 variations each; built as its first train env (reach)

@@ -15,6 +15,7 @@ from srl.belief.decoder import RewardDecoder
 from srl.belief.gmm import GMMBelief, GMMConfig
 from srl.belief.gru import GRUBelief
 from srl.belief.imagine import ImagineConfig, Imaginer, imaginary_rewards
+from srl.belief.learner import BeliefLearner, PolicyContext
 from srl.belief.ldm import LDMConfig, LDMImaginer
 from srl.belief.normalize import RunningNorm
 from srl.belief.sdvt import SDVTImaginer
@@ -74,6 +75,14 @@ def make_imaginer(cfg: Any, head: BeliefHead | None) -> Imaginer | None:
     return imaginer_cls(cfg, head)
 
 
-__all__ = ["IMAGINERS", "REGISTRY", "Belief", "BeliefConfig", "BeliefHead", "GMMConfig", "ImagineConfig", "Imaginer",
-           "LDMConfig", "RewardDecoder", "RunningNorm", "Transitions", "imaginary_rewards", "make_belief",
-           "make_imaginer", "register_configs"]
+def make_learner(belief_cfg: Any, imagine_cfg: Any, latent_dim: int, action_dim: int,
+                 suite: str) -> BeliefLearner | None:
+    """The agent's belief (None for belief=none): the head, its normaliser and the imaginer."""
+    head = make_belief(belief_cfg, latent_dim, action_dim, suite)
+    imaginer = make_imaginer(imagine_cfg, head)
+    return BeliefLearner(head, imaginer) if head is not None else None
+
+
+__all__ = ["IMAGINERS", "REGISTRY", "Belief", "BeliefConfig", "BeliefHead", "BeliefLearner", "GMMConfig",
+           "ImagineConfig", "Imaginer", "LDMConfig", "PolicyContext", "RewardDecoder", "RunningNorm", "Transitions",
+           "imaginary_rewards", "make_belief", "make_imaginer", "make_learner", "register_configs"]

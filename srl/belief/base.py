@@ -98,6 +98,10 @@ class BeliefHead(nn.Module):
         """The state of B fresh meta-episodes (reset only at a meta-episode boundary)."""
         raise NotImplementedError
 
+    def belief(self, state: Any) -> Belief:
+        """The belief a state holds (of init(): the prior)."""
+        raise NotImplementedError
+
     def step(self, state: Any, z: Tensor, action: Tensor, reward: Tensor, z_next: Tensor,
              mask: Tensor | None = None) -> tuple[Any, Belief]:
         """One transition per row (z (B, D), action (B, A), reward (B, 1)); rows with mask 0 keep their state."""

@@ -55,6 +55,9 @@ class RecurrentBelief(BeliefHead):
     def init(self, batch: int, device: torch.device | str = "cpu") -> Tensor:
         return self.rnn.init(batch, device)
 
+    def belief(self, state: Tensor) -> Belief:
+        return self._belief(state)
+
     def step(self, state: Tensor, z: Tensor, action: Tensor, reward: Tensor, z_next: Tensor,
              mask: Tensor | None = None) -> tuple[Tensor, Belief]:
         state = self.rnn.step(state, action, reward, z_next, mask)

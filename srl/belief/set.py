@@ -41,6 +41,9 @@ class SetBelief(BeliefHead):
         return (torch.ones(batch, self.dim, device=device, dtype=dtype),
                 torch.zeros(batch, self.dim, device=device, dtype=dtype))
 
+    def belief(self, state: NaturalParams) -> Belief:
+        return self._belief(state)
+
     def step(self, state: NaturalParams, z: Tensor, action: Tensor, reward: Tensor, z_next: Tensor,
              mask: Tensor | None = None) -> tuple[NaturalParams, Belief]:
         mu, var = self.factors(z, action, reward, z_next)

@@ -24,4 +24,5 @@ def make_env(task: TaskConfig, render: RenderConfig, seed: int) -> gym.Env:
     if name != task.name:
         task = dataclasses.replace(task, name=name)
     env = importlib.import_module(module).make(task, render, seed)
+    env.unwrapped.task_name = name  # named in PixelEnv.set_task's error for tasks without task parameters
     return FrameStack(env, task.frame_stack)

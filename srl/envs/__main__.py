@@ -13,7 +13,7 @@ def main() -> None:
     listing.add_argument("suite", nargs="?", choices=list(SUITES))
     args = parser.parse_args()
     if args.command == "list":
-        print("\n".join(task_names(args.suite)))
+        print("\n".join(task_names(args.suite, meta=True)))
         if args.suite in (None, "gym"):
             print("# gym/<id> also accepts any other registered Gymnasium id with a Box action space")
 

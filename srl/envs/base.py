@@ -18,7 +18,8 @@ class PixelEnv(gym.Env):
     """Pixel observations (3, H, W) uint8, actions float32 in [-1, 1], a time limit in simulator steps.
 
     Subclasses implement _reset_sim(seed), _sim_step(action) -> (reward, terminated, success, discount),
-    _render() -> (H, W, 3) uint8 and _free().
+    _render() -> (H, W, 3) uint8 and _free(). Envs of meta-RL task families (srl/tasks.py) also override
+    set_task(params).
     """
 
     metadata = {"render_modes": ["rgb_array"]}
@@ -62,6 +63,17 @@ class PixelEnv(gym.Env):
         if self.defines_success:
             info["success"] = success
         return self._frame(), total, terminated, truncated, info
+
+    def set_task(self, params: dict) -> None:
+        """Become the task with these parameters (a srl.tasks.Task's `params`) from the NEXT reset() on.
+
+        The episode in progress is not changed: call reset() after set_task. Callers hold the FrameStack that
+        make_env returns and use `env.unwrapped.set_task(task.params)` (FrameStack.set_task passes through too).
+        Only the envs of meta-RL families override this; every other task raises ValueError.
+        """
+        name = getattr(self, "task_name", None) or type(self).__name__
+        raise ValueError(f"task {name} has no task parameters; meta-RL families are gridworld/<N>, dmc/cheetah_vel, "
+                         "dmc/reacher_goal, metaworld/ml1-<task>, metaworld/ml10")
 
     def render(self) -> np.ndarray:
         return self._render()

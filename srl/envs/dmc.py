@@ -8,6 +8,7 @@ from dm_control import suite
 from srl.config import RenderConfig, TaskConfig
 from srl.envs.base import PixelEnv
 from srl.envs.rendering import fast_scene, make_fast
+from srl.tasks import CheetahVelocity, make_family
 
 ALIASES = {"cup": "ball_in_cup"}  # DrQ-v2 names ball_in_cup_* as cup_*
 
@@ -25,8 +26,9 @@ class DMCEnv(PixelEnv):
 
     defines_success = False
 
-    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
-        domain, name = split_name(task.name.split("/", 1)[1])
+    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int, load: tuple[str, str] | None = None):
+        """`load` = the dm_control (domain, task) to build when task.name is not one (the meta-RL tasks)."""
+        domain, name = load or split_name(task.name.split("/", 1)[1])
         self._env = suite.load(domain, name, task_kwargs={"random": seed, "time_limit": float("inf")})
         spec = self._env.action_spec()
         self._low, self._high = spec.minimum.astype(np.float32), spec.maximum.astype(np.float32)
@@ -61,5 +63,82 @@ class DMCEnv(PixelEnv):
         self._env.close()
 
 
+def _first_train_task(family: str) -> dict:
+    """The default task of a meta-RL env before any set_task: train task 0 of make_family(family, seed=0)."""
+    return dict(make_family(family, seed=0).tasks("train")[0].params)
+
+
+class CheetahVelEnv(DMCEnv):
+    """`dmc/cheetah_vel`: dm_control's cheetah (the `run` task's physics and initial state) with reward
+    srl.tasks.CheetahVelocity.reward(v, v*) = −|v − v*| per simulator step, v = physics.speed() (the torso's
+    forward speed, the subtree linear velocity sensor) after the step, v* from set_task({"velocity": v*}).
+
+    Default v* before any set_task: the first train task of make_family("dmc/cheetah_vel", seed=0) (decision: a
+    train-split task, so an env that is never given a task does not train on a test task).
+    """
+
+    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
+        super().__init__(task, render, seed, load=("cheetah", "run"))
+        self.velocity = self._next_velocity = float(_first_train_task("dmc/cheetah_vel")["velocity"])
+
+    def set_task(self, params: dict) -> None:
+        """{"velocity": v*} (a srl.tasks.CheetahVelocity task), in effect from the next reset()."""
+        if "velocity" not in params:
+            raise ValueError(f"dmc/cheetah_vel task parameters are {{'velocity': v*}}, got keys {sorted(params)}")
+        self._next_velocity = float(params["velocity"])
+
+    def _reset_sim(self, seed: int | None) -> None:
+        self.velocity = self._next_velocity
+        super()._reset_sim(seed)
+
+    def _sim_step(self, action: np.ndarray) -> tuple[float, bool, bool, float]:
+        _, terminated, success, discount = super()._sim_step(action)  # dm_control's run reward is dropped
+        return float(CheetahVelocity.reward(self._env.physics.speed(), self.velocity)), terminated, success, discount
+
+
+class ReacherGoalEnv(DMCEnv):
+    """`dmc/reacher_goal`: dm_control's reacher_easy (target sphere size 0.05, so the sparse reward
+    tolerance(finger-to-target distance, (0, 0.05 + 0.01)) of dm_control's reacher is unchanged) whose target
+    is put at the task's (x, y) at every reset instead of dm_control's random position (the arm's initial
+    joint angles stay random).
+
+    The target is hidden from the pixels (decision: a true meta-RL task, the goal must be inferred from
+    rewards): its rgba alpha is 0, and MuJoCo does not draw geoms with alpha 0 (nor their shadows or reflections).
+    Default target before any set_task: the first train task of make_family("dmc/reacher_goal", seed=0).
+    """
+
+    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
+        super().__init__(task, render, seed, load=("reacher", "easy"))
+        params = _first_train_task("dmc/reacher_goal")
+        self.target = self._next_target = self._target_of(params)
+        self._env.physics.named.model.geom_rgba["target", 3] = 0.0
+        dm_init = self._env.task.initialize_episode
+
+        def initialize_episode(physics) -> None:  # runs inside physics.reset_context(): forward() follows
+            dm_init(physics)  # random arm pose and a random target, which the task's target replaces
+            physics.named.model.geom_pos["target", ["x", "y"]] = self.target
+
+        self._env.task.initialize_episode = initialize_episode
+
+    @staticmethod
+    def _target_of(params: dict) -> tuple[float, float]:
+        if "target" not in params:
+            raise ValueError(f"dmc/reacher_goal task parameters are {{'angle': θ, 'target': (x, y)}}, "
+                             f"got keys {sorted(params)}")
+        x, y = params["target"]
+        return float(x), float(y)
+
+    def set_task(self, params: dict) -> None:
+        """{"angle": θ, "target": (x, y)} (a srl.tasks.ReacherGoal task; the target decides), from the next reset()."""
+        self._next_target = self._target_of(params)
+
+    def _reset_sim(self, seed: int | None) -> None:
+        self.target = self._next_target
+        super()._reset_sim(seed)
+
+
+META_TASKS = {"cheetah_vel": CheetahVelEnv, "reacher_goal": ReacherGoalEnv}
+
+
 def make(task: TaskConfig, render: RenderConfig, seed: int) -> PixelEnv:
-    return DMCEnv(task, render, seed)
+    return META_TASKS.get(task.name.split("/", 1)[1], DMCEnv)(task, render, seed)

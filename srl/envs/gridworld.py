@@ -38,6 +38,7 @@ class GridWorld(PixelEnv):
         self.dead_zone = dead_zone
         self.goal: Cell = self.goals[0]
         self._fixed_goal: Cell | None = None
+        self._next_terminate: bool | None = None  # set_task's terminate_on_goal, applied at the next reset
         self.pos: Cell = self.start
         self._edges = np.linspace(0, image_size, size + 1).round().astype(int)
         self._background = self._draw_background(image_size)
@@ -53,18 +54,41 @@ class GridWorld(PixelEnv):
             image[:, edge] = LINE
         return image
 
+    def _cell(self, cell: Sequence[int]) -> Cell:
+        cell = (int(cell[0]), int(cell[1]))
+        if not (0 <= cell[0] < self.size and 0 <= cell[1] < self.size):
+            raise ValueError(f"goal {cell} is outside the {self.size}x{self.size} grid")
+        return cell
+
     def set_goal(self, cell: Cell | None) -> None:
-        """Fix the goal for this and later episodes (meta-RL task choice); None samples from `goals` again."""
+        """Fix the goal for this and later episodes, from now on (mid-episode too); None samples from `goals` again."""
         if cell is not None:
-            cell = (int(cell[0]), int(cell[1]))
-            if not (0 <= cell[0] < self.size and 0 <= cell[1] < self.size):
-                raise ValueError(f"goal {cell} is outside the {self.size}x{self.size} grid")
+            cell = self._cell(cell)
             self.goal = cell
         self._fixed_goal = cell
+
+    def set_task(self, params: dict) -> None:
+        """A srl.tasks.GridGoals task: {"goal": (row, col)}, fixed from the next reset() on (every later episode).
+
+        Optional key "terminate_on_goal" (bool) changes whether reaching the goal ends the episode; without it the
+        current setting stays (True by default: gridworld/<N> episodes end at the goal). Meta-RL rollouts that
+        should keep collecting reward 1 per step at the goal (VariBAD's gridworld) pass False.
+        """
+        unknown = set(params) - {"goal", "terminate_on_goal"}
+        if "goal" not in params or unknown:
+            raise ValueError(f"gridworld task parameters are {{'goal': (row, col)[, 'terminate_on_goal': bool]}}, "
+                             f"got keys {sorted(params)}")
+        self._fixed_goal = self._cell(params["goal"])  # self.goal (this episode's) changes at reset
+        if "terminate_on_goal" in params:
+            self._next_terminate = bool(params["terminate_on_goal"])
 
     def _reset_sim(self, seed: int | None) -> None:
         if self._fixed_goal is None:
             self.goal = self.goals[int(self.np_random.integers(len(self.goals)))]
+        else:
+            self.goal = self._fixed_goal
+        if self._next_terminate is not None:
+            self.terminate_on_goal, self._next_terminate = self._next_terminate, None
         self.pos = self.start
 
     def _sim_step(self, action: np.ndarray) -> tuple[float, bool, bool, float]:

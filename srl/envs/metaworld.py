@@ -1,5 +1,9 @@
-"""Meta-World v3 tasks `metaworld/<task>` (MT1, one task), pixels from the corner2 camera by default."""
+"""Meta-World v3 tasks `metaworld/<task>` (MT1, one task), pixels from the corner2 camera by default; and the
+meta-RL envs `metaworld/ml1-<task>` and `metaworld/ml10`, whose task (env and goal variation) set_task picks."""
 from __future__ import annotations
+
+import functools
+from typing import Any
 
 import gymnasium as gym
 import metaworld  # noqa: F401  (registers the Meta-World/* ids)
@@ -48,5 +52,109 @@ class MetaWorldEnv(PixelEnv):
         self._env.close()
 
 
+@functools.lru_cache(maxsize=4)
+def benchmark(kind: str, seed: int, env_name: str | None = None) -> metaworld.Benchmark:
+    """metaworld.ML1(env_name, seed=seed) or metaworld.ML10(seed=seed), built once per process (ML10 takes ~20 s
+    on a 2-core CPU, ML1 ~3 s: they step every env through 50 resets to draw the goal variations)."""
+    if kind == "ML1":
+        return metaworld.ML1(env_name, seed=seed)
+    if kind == "ML10":
+        return metaworld.ML10(seed=seed)
+    raise ValueError(f"unknown Meta-World benchmark {kind!r}: expected ML1 or ML10")
+
+
+def resolve(params: dict[str, Any]) -> metaworld.Task:
+    """The metaworld Task of srl.tasks.MetaWorldTasks params {benchmark, split, env_name, variation, seed}:
+    variation i = the i-th of the split's tasks of env_name, in the benchmark's order."""
+    missing = {"benchmark", "split", "env_name", "variation", "seed"} - set(params)
+    if missing:
+        raise ValueError(f"Meta-World task parameters lack {sorted(missing)}; got {params}")
+    kind, split, env_name = params["benchmark"], params["split"], params["env_name"]
+    if split not in ("train", "test"):
+        raise ValueError(f"unknown split {split!r}: expected train or test")
+    bench = benchmark(kind, int(params["seed"]), env_name if kind == "ML1" else None)
+    tasks = [t for t in (bench.train_tasks if split == "train" else bench.test_tasks) if t.env_name == env_name]
+    if not tasks:
+        raise ValueError(f"{env_name!r} is not a {split} env of {kind}")
+    variation = int(params["variation"])
+    if not 0 <= variation < len(tasks):
+        raise ValueError(f"variation {variation} out of range: {kind} {split} has {len(tasks)} of {env_name}")
+    return tasks[variation]
+
+
+def default_params(name: str) -> dict[str, Any]:
+    """Before any set_task: train task 0 of make_family(name, seed=0) (for ml10, variation 0 of its first train
+    env, reach-v3)."""
+    from srl.tasks import make_family
+
+    return dict(make_family(name, seed=0).tasks("train")[0].params)
+
+
+class MetaWorldTaskEnv(PixelEnv):
+    """`metaworld/ml1-<task>` / `metaworld/ml10`: one raw Meta-World v3 env set to a benchmark task (goal hidden
+    from the state, as in ML1/ML10; the pixels show what the scene shows). Rendering as MetaWorldEnv: the
+    task's camera (corner2), rotated upright, image_size square.
+
+    set_task(params) takes effect at the next reset(): the benchmark is built (cached per process), and where the
+    task's env class differs from the current one (ML10) the env is rebuilt and the old one's renderer freed.
+    """
+
+    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
+        self._camera = task.camera or "corner2"
+        self._image_size, self._fast = task.image_size, render.fast
+        self._episode_frames = task.episode_frames
+        self._sparse = task.reward_mode == "sparse"
+        self._env_seed = seed
+        self._pending: dict[str, Any] | None = default_params(task.name)
+        self.task_params: dict[str, Any] | None = None  # the task in effect (set at reset)
+        # Build the default task's env class now (action space, GL context); its benchmark only at the first reset.
+        self._env = self._build(metaworld.ALL_V3_ENVIRONMENTS[self._pending["env_name"]])
+        super().__init__(self._env.action_space.shape[0], task.image_size, task.action_repeat, task.episode_frames,
+                         seed)
+
+    def _build(self, cls: type) -> gym.Env:
+        env = cls(render_mode="rgb_array", camera_name=self._camera, width=self._image_size, height=self._image_size,
+                  reward_function_version="v2")
+        # SawyerXYZEnv raises once curr_path_length passes max_path_length (500): allow longer episodes.
+        env.max_path_length = max(self._episode_frames, env.max_path_length)
+        env.seed(self._env_seed)
+        open_viewer(env, self._fast)
+        return env
+
+    def set_task(self, params: dict) -> None:
+        """A srl.tasks.MetaWorldTasks task: {"benchmark": "ML1"|"ML10", "split", "env_name": "<task>-v3",
+        "variation": i, "seed": s}; checked now, in effect from the next reset()."""
+        resolve(params)
+        self._pending = dict(params)
+
+    def _reset_sim(self, seed: int | None) -> None:
+        if self._pending is not None:
+            task = resolve(self._pending)
+            cls = metaworld.ALL_V3_ENVIRONMENTS[task.env_name]
+            if type(self._env) is not cls:
+                self._env.close()  # frees its renderer and GL context
+                self._env = self._build(cls)
+            self._env.set_task(task)
+            self.task_params, self._pending = self._pending, None
+        if seed is not None:
+            self._env_seed = seed
+            self._env.seed(seed)
+        self._env.reset()
+
+    def _sim_step(self, action: np.ndarray) -> tuple[float, bool, bool, float]:
+        _, reward, _, _, info = self._env.step(action)
+        success = bool(info["success"])
+        return (float(success) if self._sparse else float(reward)), False, success, 1.0
+
+    def _render(self) -> np.ndarray:
+        return upright(self._env.render())
+
+    def _free(self) -> None:
+        self._env.close()
+
+
 def make(task: TaskConfig, render: RenderConfig, seed: int) -> PixelEnv:
+    name = task.name.split("/", 1)[1]
+    if name == "ml10" or name.startswith("ml1-"):
+        return MetaWorldTaskEnv(task, render, seed)
     return MetaWorldEnv(task, render, seed)

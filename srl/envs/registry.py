@@ -31,18 +31,48 @@ def _gym_ids() -> set[str]:
     return set(gym.registry)
 
 
-def task_names(suite: str | None = None) -> list[str]:
-    """Every listed name `suite/task` (of one suite, or all); gym/<id> also accepts unlisted Gymnasium ids."""
+def _suites(suite: str | None) -> list[str]:
     suites = [suite] if suite else list(SUITES)
     for name in suites:
         if name not in SUITES:
             raise UnknownTaskError(f"unknown suite {name!r}; suites: {', '.join(SUITES)}")
-    return [f"{s}/{t}" for s in suites for t in suite_config(s)["tasks"]]
+    return suites
+
+
+@functools.cache
+def meta_tasks(suite: str) -> dict[str, dict]:
+    """The suite's meta-RL task envs (yaml `meta_tasks`) -> their preset overrides. A key holding "<task>"
+    stands for one name per entry of `tasks` (metaworld's ml1-<task>), with that task's settings under its own."""
+    cfg = suite_config(suite)
+    out = {}
+    for key, overrides in (cfg.get("meta_tasks") or {}).items():
+        if "<task>" in key:
+            for task, own in cfg["tasks"].items():
+                out[key.replace("<task>", task)] = {**(own or {}), **(overrides or {})}
+        else:
+            out[key] = dict(overrides or {})
+    return out
+
+
+def task_names(suite: str | None = None, meta: bool = False) -> list[str]:
+    """Every listed name `suite/task` (of one suite, or all); gym/<id> also accepts unlisted Gymnasium ids.
+
+    meta=True adds the meta-RL task envs (dmc/cheetah_vel, dmc/reacher_goal, metaworld/ml1-<task>, metaworld/ml10;
+    gridworld/<N> is listed already), which are valid names too but not suite tasks of their own.
+    """
+    suites = _suites(suite)
+    names = [f"{s}/{t}" for s in suites for t in suite_config(s)["tasks"]]
+    return names + meta_task_names(suite) if meta else names
+
+
+def meta_task_names(suite: str | None = None) -> list[str]:
+    """The valid names of meta-RL task envs (yaml `meta_tasks`, patterns expanded)."""
+    return [f"{s}/{t}" for s in _suites(suite) for t in meta_tasks(s)]
 
 
 def _all_spellings() -> list[str]:
     aliases = [f"{s}/{a}" for s in SUITES for a in suite_config(s).get("aliases", {})]
-    return task_names() + aliases
+    return task_names(meta=True) + aliases
 
 
 def close_matches(name: str) -> list[str]:
@@ -63,13 +93,14 @@ def _unknown(name: str) -> UnknownTaskError:
 
 
 def canonical(name: str) -> str:
-    """The listed spelling of a task name (resolves aliases such as dmc/ball_in_cup_catch)."""
+    """The listed spelling of a task name (resolves aliases such as dmc/ball_in_cup_catch); meta-RL task envs
+    (yaml `meta_tasks`) are valid too."""
     suite, _, task = name.partition("/")
     if suite not in SUITES or not task:
         raise _unknown(name)
     cfg = suite_config(suite)
     task = cfg.get("aliases", {}).get(task, task)
-    if task in cfg["tasks"] or (suite == "gym" and task in _gym_ids()):
+    if task in cfg["tasks"] or task in meta_tasks(suite) or (suite == "gym" and task in _gym_ids()):
         return f"{suite}/{task}"
     raise _unknown(name)
 
@@ -79,7 +110,7 @@ def task_preset(name: str) -> dict:
     name = canonical(name)
     suite, task = name.split("/", 1)
     cfg = suite_config(suite)
-    overrides = dict(cfg["tasks"].get(task) or {})
+    overrides = dict((cfg["tasks"][task] if task in cfg["tasks"] else meta_tasks(suite).get(task)) or {})
     if suite == "gym" and task not in cfg["tasks"]:
         import gymnasium as gym
 

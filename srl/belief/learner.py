@@ -1,0 +1,141 @@
+"""The belief inside the agent (SPEC §6): beliefs of sampled meta-episodes for the policy, the head's loss,
+imaginary relabelling, and the running belief while acting.
+
+The policy sees the running-normalised (μ_b, logvar_b) next to its trunk features (the context). With a decoder
+the context is detached and the ELBO trains the head; without one the critic loss does (RL², PEARL).
+Imaginary rows (a share of the meta-episodes of each batch) get decoder rewards and the belief the head infers
+from them; they reach the critic and actor only, never the head or the decoder.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import torch
+from torch import Tensor, nn
+
+from srl.belief.base import BeliefHead, Transitions
+from srl.belief.imagine import Imaginer
+from srl.belief.normalize import RunningNorm
+
+
+@dataclass
+class PolicyContext:
+    """What a meta batch gives the update; B policy rows."""
+
+    context: Tensor  # (B, 2d) normalised belief at obs (grad into the head when it has no decoder)
+    next_context: Tensor  # (B, 2d) the same at next_obs, no grad
+    reward: Tensor  # (B, 1) the n-step reward, imaginary in relabelled rows
+    loss: Tensor  # scalar: the head's ELBO (decoder) or regulariser (critic-trained head)
+    metrics: dict[str, Tensor]
+
+
+def _rows(x: Tensor, row: Tensor, index: Tensor) -> Tensor:
+    """x (M, P, k) at (row (B,), index (B,) or (B, n)) -> (B, k) or (B, n, k)."""
+    return x[row.view(-1, *([1] * (index.dim() - 1))), index]
+
+
+class BeliefLearner(nn.Module):
+    """A belief head, its running normaliser and optionally an imaginer."""
+
+    def __init__(self, head: BeliefHead, imaginer: Imaginer | None) -> None:
+        super().__init__()
+        self.head = head
+        self.norm = RunningNorm(head.out_dim)
+        self.imaginer = imaginer
+
+    @property
+    def context_dim(self) -> int:
+        return self.head.out_dim
+
+    # ---------------------------------------------------------------- acting
+    @torch.no_grad()
+    def reset(self, device: torch.device) -> tuple[Any, Tensor]:
+        """A fresh meta-episode: (state, context (1, 2d) of the prior)."""
+        state = self.head.init(1, device)
+        return state, self._context(self.head.belief(state))
+
+    @torch.no_grad()
+    def observe(self, state: Any, z: Tensor, action: Tensor, reward: float, z_next: Tensor) -> tuple[Any, Tensor]:
+        """One real transition (z (1, D), action (1, A)) -> (state, context (1, 2d))."""
+        reward_t = torch.full((1, 1), float(reward), device=z.device)
+        state, belief = self.head.step(state, z, action, reward_t, z_next)
+        return state, self._context(belief)
+
+    def _context(self, belief: tuple[Tensor, Tensor]) -> Tensor:
+        return self.norm(torch.cat(belief, -1))
+
+    # ---------------------------------------------------------------- training
+    def policy_context(self, batch: dict[str, Tensor], encode: Callable[[Tensor], Tensor]) -> PolicyContext:
+        """Beliefs of the batch's meta-episodes (latents by `encode`, no grad) at its policy rows."""
+        obs = batch["meta_obs"]  # (M, F, k*C, H, W)
+        num_meta, num_frames = obs.shape[:2]
+        latent = encode(obs.flatten(0, 1)).unflatten(0, (num_meta, num_frames))  # (M, F, D)
+        index = batch["meta_z"].long()  # (M, W)
+        seq = Transitions(z=_rows(latent, torch.arange(num_meta, device=index.device), index),
+                          action=batch["meta_action"], reward=batch["meta_reward"].unsqueeze(-1),
+                          z_next=_rows(latent, torch.arange(num_meta, device=index.device), index + 1))
+        mask = batch["meta_mask"]  # (M, W)
+        beliefs = self.head.policy_input(self.head(seq, mask))  # (M, W+1, 2d)
+        valid = torch.arange(mask.shape[1] + 1, device=mask.device) <= mask.sum(1, keepdim=True)  # (M, W+1)
+        self.norm.update(beliefs[valid])
+        contexts = self.norm(beliefs)
+        row, prefix, next_prefix = batch["meta_row"].long(), batch["prefix"].long(), batch["next_prefix"].long()
+        context, next_context = _rows(contexts, row, prefix), _rows(contexts, row, next_prefix).detach()
+        reward = batch["reward"]
+        loss, metrics = self.head.loss(seq, mask)
+        if self.imaginer is not None:
+            with torch.no_grad():
+                imagined = self._imagine(seq, mask, batch["meta_task"])
+            if imagined is not None:
+                metas, imaginary_reward, imaginary_contexts = imagined  # (R,), (R, W), (R, W+1, 2d)
+                slot = torch.full((num_meta,), -1, dtype=torch.long, device=row.device)
+                slot[metas] = torch.arange(len(metas), device=row.device)
+                rows = slot[row]  # (B,) index into the relabelled meta-episodes, -1 for real rows
+                real = rows < 0
+                r = rows.clamp(min=0)
+                weight = batch["nstep_weight"]  # (B, n)
+                n_step = (weight * _rows(imaginary_reward.unsqueeze(-1), r, batch["nstep_index"].long())
+                          .squeeze(-1)).sum(1, keepdim=True)
+                reward = torch.where(real.unsqueeze(1), reward, n_step)
+                context = torch.where(real.unsqueeze(1), context, _rows(imaginary_contexts, r, prefix))
+                next_context = torch.where(real.unsqueeze(1), next_context, _rows(imaginary_contexts, r, next_prefix))
+                metrics["imaginary_rows"] = (~real).float().mean()
+                metrics["imaginary_reward"] = imaginary_reward.sum() / mask[metas].sum().clamp(min=1)
+        return PolicyContext(context, next_context, reward, loss, metrics)
+
+    def _imagine(self, seq: Transitions, mask: Tensor, task: Tensor) -> tuple[Tensor, Tensor, Tensor] | None:
+        """Relabel a `fraction` of the meta-episodes: (their indices (R,), rewards (R, W), contexts (R, W+1, 2d))."""
+        num_meta = mask.shape[0]
+        count = max(1, round(self.imaginer.cfg.fraction * num_meta))
+        metas = torch.arange(count, device=mask.device)  # the batch's meta-episodes are in random order already
+        sources = sources_mask = None
+        n = self.imaginer.n_sources
+        if n:
+            picks = [distinct_tasks(task, n) for _ in range(count)]
+            keep = [i for i, p in enumerate(picks) if p is not None]
+            if not keep:
+                return None  # the batch holds fewer than n distinct training tasks
+            metas = metas[keep]
+            src = torch.stack([picks[i] for i in keep])  # (R, n)
+            sources = Transitions(*(x[src] for x in (seq.z, seq.action, seq.reward, seq.z_next)))
+            sources_mask = mask[src]
+        sub = Transitions(*(x[metas] for x in (seq.z, seq.action, seq.reward, seq.z_next)))
+        reward = self.imaginer(sub, mask[metas], sources, sources_mask)  # (R, W, 1)
+        relabelled = Transitions(sub.z, sub.action, reward, sub.z_next)
+        contexts = self.norm(self.head.policy_input(self.head(relabelled, mask[metas])))
+        return metas, reward.squeeze(-1), contexts
+
+
+def distinct_tasks(task: Tensor, n: int) -> Tensor | None:
+    """Indices of n meta-episodes with pairwise different task ids, drawn at random; None if there are fewer."""
+    order = torch.randperm(len(task), device=task.device)
+    picked, seen = [], set()
+    for i in order.tolist():
+        t = int(task[i])
+        if t not in seen:
+            seen.add(t)
+            picked.append(i)
+            if len(picked) == n:
+                return torch.tensor(picked, device=task.device)
+    return None
