@@ -215,7 +215,7 @@ class DrQV2Agent:
             metrics.update({f"aux/{k}": float(v) for k, v in aux_metrics.items()})
             metrics.update({f"latent/{k}": v for k, v in latent_diagnostics(z_bar.float()).items()})
             if belief is not None:
-                metrics.update({f"belief/{k}": float(v) for k, v in belief.metrics.items()})
+                metrics.update({f"belief/{k}": float(v.detach()) for k, v in belief.metrics.items()})
         return metrics
 
     def next_value(self, h_next: Tensor, std: float, step: int, context: Tensor | None = None) -> Tensor:

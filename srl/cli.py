@@ -95,7 +95,11 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[object, str]:
         if config.is_meta:
             from srl.tasks import make_family
 
-            make_family(config.task.name, config.seed)  # meta-RL needs a task family: fail before anything runs
+            from srl.belief import make_learner
+
+            # Fail before anything runs: meta-RL needs a task family, and the imaginer must suit the head.
+            make_family(config.task.name, config.seed)
+            make_learner(config.belief, config.imagine, config.agent.feature_dim, 1, config.task.suite)
         return config, text
     except (ValueError, OmegaConfBaseException) as e:
         raise UserError(str(e).strip()) from e

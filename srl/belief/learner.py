@@ -87,6 +87,8 @@ class BeliefLearner(nn.Module):
         if self.imaginer is not None:
             with torch.no_grad():
                 imagined = self._imagine(seq, mask, batch["meta_task"])
+            # The same keys on every logged update (update.csv's header is fixed by its first row).
+            metrics["imaginary_rows"] = metrics["imaginary_reward"] = torch.zeros(())
             if imagined is not None:
                 metas, imaginary_reward, imaginary_contexts = imagined  # (R,), (R, W), (R, W+1, 2d)
                 slot = torch.full((num_meta,), -1, dtype=torch.long, device=row.device)

@@ -1,0 +1,273 @@
+"""Meta-RL integration (SPEC §6): meta-episode replay, beliefs recomputed at sample time, imaginary relabelling,
+the trainer's meta-episode loop, and per-rollout evaluation."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from srl.belief import BeliefConfig, ImagineConfig, make_learner
+from srl.belief.imagine import Imaginer
+from srl.belief.learner import BeliefLearner
+from srl.replay import ReplayBuffer
+
+ROOT = Path(__file__).resolve().parents[1]
+FRAME = (3, 4, 4)
+
+
+def frame(value: int) -> np.ndarray:
+    return np.full(FRAME, value % 256, np.uint8)
+
+
+def fill(replay: ReplayBuffer, metas: list[tuple[int, int, list[int]]], first_meta: int = 0) -> dict:
+    """Store meta-episodes (task id, meta id, rollout lengths); every frame/reward/action value is unique.
+
+    Returns {(meta id, meta step): (reward, frame value of obs_t)} for checking samples against.
+    """
+    truth, value = {}, 1
+    for task, meta_id, lengths in metas:
+        step = 0
+        for rollout, length in enumerate(lengths):
+            replay.add_first(frame(value))
+            for _ in range(length):
+                obs_value = value
+                value += 1
+                reward = float(meta_id * 1000 + step)
+                truth[(meta_id, step)] = (reward, obs_value)
+                replay.add(np.full(2, step / 100, np.float32), reward, 1.0, frame(value), task_id=task,
+                           meta_id=meta_id, rollout=rollout, meta_step=step)
+                step += 1
+            value += 1
+            replay.end_episode()
+    return truth
+
+
+def meta_replay(nstep: int = 3, capacity: int = 1000, **kwargs) -> ReplayBuffer:
+    return ReplayBuffer(capacity, FRAME, 2, frame_stack=1, nstep=nstep, discount=0.5, meta=True, **kwargs)
+
+
+def test_sample_meta_prefixes_task_ids_and_frames():
+    replay = meta_replay()
+    truth = fill(replay, [(7, 0, [4, 3, 5]), (2, 1, [2, 6]), (7, 2, [5, 5, 1])])
+    batch = replay.sample_meta(3, 64, np.random.default_rng(0))
+    row, prefix = batch["meta_row"], batch["prefix"]
+    # The belief index of a transition is the number of transitions before it in its meta-episode.
+    np.testing.assert_array_equal(prefix, batch["meta_step"])
+    np.testing.assert_array_equal(batch["meta_task"][row], batch["task_id"])
+    meta_id = batch["meta_id"]
+    for i in range(64):
+        reward, obs_value = truth[(int(meta_id[i]), int(prefix[i]))]
+        assert batch["meta_reward"][row[i], prefix[i]] == reward
+        z_frame = batch["meta_z"][row[i], prefix[i]]
+        assert batch["meta_obs"][row[i], z_frame, 0, 0, 0] == obs_value
+        # z_{t+1} is the next frame of the same rollout (its terminal frame at a rollout's end).
+        assert batch["meta_obs"][row[i], z_frame + 1, 0, 0, 0] == obs_value + 1
+        np.testing.assert_array_equal(batch["meta_obs"][row[i], z_frame], batch["obs"][i])
+    lengths = batch["meta_mask"].sum(1)
+    assert sorted(lengths.tolist()) == [8.0, 11.0, 12.0]
+    assert (batch["next_prefix"] <= lengths[row]).all()
+
+
+def test_nstep_never_crosses_a_meta_episode_or_rollout():
+    replay = meta_replay(nstep=3)
+    fill(replay, [(0, 0, [2, 2]), (1, 1, [3])])
+    batch = replay.sample_meta(2, 200, np.random.default_rng(1))
+    for i in range(200):
+        # Independent sum: rewards r_{t+i} of the same rollout only, γ = 0.5, no terminations.
+        meta_id, step, rollout = int(batch["meta_id"][i]), int(batch["meta_step"][i]), int(batch["rollout"][i])
+        rollout_end = {(0, 0): 2, (0, 1): 4, (1, 0): 3}[(meta_id, rollout)]
+        expected = sum(0.5 ** k * (meta_id * 1000 + s) for k, s in enumerate(range(step, min(step + 3, rollout_end))))
+        assert batch["reward"][i, 0] == pytest.approx(expected)
+        relabel = (batch["nstep_weight"][i] * batch["meta_reward"][batch["meta_row"][i], batch["nstep_index"][i]]).sum()
+        assert relabel == pytest.approx(expected)
+        assert batch["next_prefix"][i] == min(step + 3, rollout_end)
+
+
+def test_eviction_and_load_never_leave_a_meta_episode_without_its_first_rollouts(tmp_path):
+    replay = meta_replay(capacity=20, save_dir=tmp_path)
+    fill(replay, [(0, 0, [6, 6]), (1, 1, [6, 6]), (2, 2, [5, 3])])  # the third evicts the first whole
+    assert replay.max_meta_id() == 2
+    assert [replay._fields["rollout"][start] for _, start, _ in replay._episodes] == [0, 1, 0, 1]
+    assert len(replay) == 20
+    batch = replay.sample_meta(4, 32, np.random.default_rng(0))
+    assert set(batch["meta_task"].tolist()) <= {1, 2}
+    # Reloading into a smaller buffer: the oldest meta-episode does not fit whole and is dropped, not cut.
+    small = meta_replay(capacity=14, save_dir=tmp_path)
+    assert small.load() == 2
+    assert [small._fields["meta_id"][start] for _, start, _ in small._episodes] == [2, 2]
+
+
+def test_window_cuts_long_meta_episodes_and_keeps_indices_consistent():
+    replay = meta_replay(nstep=2)
+    fill(replay, [(0, 0, [10, 10]), (1, 1, [10, 10])])
+    batch = replay.sample_meta(2, 128, np.random.default_rng(3), window=6, burn_in=2)
+    assert batch["meta_mask"].shape[1] == 6 and (batch["meta_mask"].sum(1) == 6).all()
+    row, prefix = batch["meta_row"], batch["prefix"]
+    assert (prefix < 6).all() and (batch["next_prefix"] <= 6).all()
+    for i in range(128):
+        z_frame = batch["meta_z"][row[i], prefix[i]]
+        np.testing.assert_array_equal(batch["meta_obs"][row[i], z_frame], batch["obs"][i])
+        # A window that starts past step 0 only trains transitions after its burn-in.
+        window_start = batch["meta_step"][i] - prefix[i]
+        assert window_start == 0 or prefix[i] >= 2
+
+
+def tiny_learner(name: str = "gru", decoder: bool = True, imagine: str = "none") -> BeliefLearner:
+    torch.manual_seed(0)
+    cfg = {"name": name, "dim": 3, "hidden_dim": 16, "embed_dim": 8, "decoder": decoder, "decoder_hidden": 16}
+    return make_learner(cfg, {"name": imagine}, latent_dim=4, action_dim=2, suite="gridworld")
+
+
+def encode_stub(obs: torch.Tensor) -> torch.Tensor:
+    """A fixed 'encoder': the frame value in 4 features."""
+    v = obs.float().flatten(1)[:, :1] / 255.0
+    return torch.cat([v, v ** 2, torch.sin(7 * v), torch.cos(3 * v)], 1)
+
+
+def torch_batch(replay: ReplayBuffer, seed: int = 0, num_meta: int = 3, batch: int = 32) -> dict:
+    return {k: torch.from_numpy(v) for k, v in replay.sample_meta(num_meta, batch, np.random.default_rng(seed)).items()}
+
+
+@pytest.mark.parametrize("name", ["gru", "set", "gmm"])
+def test_beliefs_recomputed_at_sample_time_equal_the_running_belief(name):
+    """What the agent acted on (step by step while collecting) is what the update sees (from the stored prefix)."""
+    learner = tiny_learner(name)
+    replay = meta_replay()
+    truth = fill(replay, [(0, 0, [3, 4]), (1, 1, [5, 2]), (2, 2, [4, 4])])
+    online = {}  # (meta id, step) -> raw belief before that transition
+    for meta_id, lengths in ((0, [3, 4]), (1, [5, 2]), (2, [4, 4])):
+        state = learner.head.init(1)
+        step = 0
+        for length in lengths:
+            for _ in range(length):
+                online[(meta_id, step)] = torch.cat(learner.head.belief(state), -1)
+                reward, value = truth[(meta_id, step)]
+                z, z_next = encode_stub(torch.tensor(frame(value))[None]), encode_stub(torch.tensor(frame(value + 1))[None])
+                state, _ = learner.head.step(state, z, torch.full((1, 2), step / 100), torch.tensor([[reward]]), z_next)
+                step += 1
+    batch = torch_batch(replay)
+    ctx = learner.policy_context(batch, encode_stub)
+    for i in range(32):
+        key = (int(batch["meta_id"][i]), int(batch["meta_step"][i]))
+        torch.testing.assert_close(ctx.context[i], learner.norm(online[key])[0], rtol=1e-5, atol=1e-5)
+
+
+def test_context_gradient_reaches_the_head_only_without_a_decoder():
+    replay = meta_replay()
+    fill(replay, [(0, 0, [3, 4]), (1, 1, [5, 2])])
+    batch = torch_batch(replay, num_meta=2)
+    with_decoder = tiny_learner("gru", decoder=True).policy_context(batch, encode_stub)
+    assert not with_decoder.context.requires_grad  # the ELBO trains the head
+    rl2 = tiny_learner("gru", decoder=False)
+    ctx = rl2.policy_context(batch, encode_stub)
+    ctx.context.sum().backward()
+    assert rl2.head.rnn.gru.weight_hh_l0.grad.abs().sum() > 0  # the critic loss trains the head (RL²)
+    assert not ctx.next_context.requires_grad
+
+
+class ConstantImaginer(Imaginer):
+    """r̃ = 1 on every real transition: makes the relabelled n-step reward checkable by hand."""
+
+    def __call__(self, seq, mask, sources=None, sources_mask=None):
+        return mask.unsqueeze(-1).clone()
+
+
+def test_imaginary_rows_get_relabelled_rewards_and_never_train_the_head():
+    learner = tiny_learner("gru")
+    learner.imaginer = ConstantImaginer(ImagineConfig(name="const", fraction=0.5), learner.head)
+    replay = meta_replay(nstep=3)
+    fill(replay, [(0, 0, [3, 4]), (1, 1, [5, 2]), (2, 2, [4, 4]), (3, 3, [6])])
+    batch = torch_batch(replay, num_meta=4, batch=64)
+    ctx = learner.policy_context(batch, encode_stub)
+    imaginary = batch["meta_row"] < 2  # round(0.5 * 4) meta-episodes, the first of the (random) draw
+    torch.testing.assert_close(ctx.reward[imaginary, 0], batch["nstep_weight"][imaginary].sum(1))
+    torch.testing.assert_close(ctx.reward[~imaginary], batch["reward"][~imaginary])
+    assert ctx.metrics["imaginary_rows"] == pytest.approx(imaginary.float().mean().item())
+    assert not ctx.reward.requires_grad and not ctx.context.requires_grad
+
+
+def test_ldm_sources_are_distinct_training_tasks():
+    from srl.belief.learner import distinct_tasks
+
+    task = torch.tensor([3, 3, 1, 3, 2])
+    for _ in range(20):
+        picked = distinct_tasks(task, 3)
+        assert len(set(task[picked].tolist())) == 3
+    assert distinct_tasks(torch.tensor([1, 1, 1]), 2) is None
+
+
+def run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+TINY = ["task=gridworld/5", "task.image_size=16", "meta.rollouts=2", "aux=none", "agent.batch_size=8",
+        "agent.hidden_dim=16", "agent.feature_dim=8", "agent.num_seed_frames=40", "agent.num_expl_steps=20",
+        "num_train_frames=120", "eval_every_frames=1000", "checkpoint_every_frames=1000", "meta.batch=3",
+        "meta.eval_tasks=2", "save_video=false", "device=cpu", "belief.hidden_dim=16", "belief.decoder_hidden=16"]
+
+
+@pytest.mark.parametrize("heads", [["belief=gru"], ["belief=gru", "belief.decoder=false"], ["belief=set"],
+                                   ["belief=gmm", "belief.n_subtasks=4"], ["belief=gru", "imagine=ldm"],
+                                   ["belief=gmm", "belief.n_subtasks=4", "imagine=sdvt"]],
+                         ids=["gru", "rl2", "set", "gmm", "gru-ldm", "gmm-sdvt"])
+def test_each_head_trains_and_evaluates_per_rollout(tmp_path, heads):
+    run_dir = tmp_path / "run"
+    result = run(str(ROOT / "train.py"), *TINY, *heads, f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    header = (run_dir / "update.csv").read_text().splitlines()[0]
+    assert "belief/belief_loss" in header
+    if "imagine=ldm" in heads or "imagine=sdvt" in heads:
+        assert "belief/imaginary_reward" in header
+    evals = (run_dir / "eval.csv").read_text().splitlines()
+    assert {"test_return_r1", "test_return_r2", "train_success_r2", "test_never_solved"} <= set(evals[0].split(","))
+    assert len(evals) == 3  # frame 0 and the end
+    result = run(str(ROOT / "eval.py"), f"checkpoint={run_dir / 'checkpoint.pt'}", "device=cpu", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    summary = json.loads((run_dir / "eval.json").read_text())
+    assert summary["train"]["tasks"] == 14 and summary["test"]["tasks"] == 7  # every task of 5x5's splits
+    assert len(summary["test"]["return"]) == len(summary["test"]["success"]) == 2
+    assert 0 <= summary["test"]["never_solved"] <= 7
+    assert summary["episode_reward"] == summary["test"]["return"][-1]
+
+
+def test_meta_run_logs_rollouts_and_resumes_with_fresh_meta_episode_ids(tmp_path):
+    run_dir = tmp_path / "run"
+    tiny = [a for a in TINY if not a.startswith(("meta.rollouts=", "checkpoint_every_frames="))]
+    args = [str(ROOT / "train.py"), *tiny, "meta.rollouts=3", "belief=set", "checkpoint_every_frames=40",
+            f"hydra.run.dir={run_dir}"]
+    assert run(*args, cwd=tmp_path).returncode == 0
+    rows = (run_dir / "train.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    meta, rollout = header.index("meta_episode"), header.index("rollout")
+    cells = [r.split(",") for r in rows[1:]]
+    assert [c[rollout] for c in cells[:4]] == ["0", "1", "2", "0"]
+    assert [c[meta] for c in cells[:4]] == ["0", "0", "0", "1"]
+    # A crash after the last checkpoint: resume from the previous one. Rollouts stored after it stay in the replay
+    # with their ids, so the resumed run numbers its meta-episodes after them and no two groups merge.
+    (run_dir / "checkpoint.pt").unlink()
+    result = run(*args, cwd=tmp_path)
+    assert result.returncode == 0 and "resumed from" in result.stdout + result.stderr, result.stderr[-2000:]
+    replay = ReplayBuffer(100_000, (3, 16, 16), 2, 1, 3, 0.95, save_dir=run_dir / "replay", meta=True)
+    replay.load()
+    ids = [int(replay._fields["meta_id"][s]) for _, s, _ in replay._episodes]
+    rollouts = [int(replay._fields["rollout"][s]) for _, s, _ in replay._episodes]
+    assert ids == sorted(ids)
+    assert all(r == (0 if i == 0 or ids[i - 1] != ids[i] else rollouts[i - 1] + 1) for i, r in enumerate(rollouts))
+    assert max(rollouts) <= 2
+    starts = [i for i, r in enumerate(rollouts) if r == 0]
+    assert len({ids[i] for i in starts}) == len(starts)  # no id given to two meta-episodes
+
+
+@pytest.mark.parametrize("args, message", [
+    (["belief=gru"], "meta.rollouts"),
+    (["meta.rollouts=2", "task=dmc/walker_walk"], "unknown task family"),
+    (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "imagine=sdvt"], "needs belief=gmm"),
+    (["meta.rollouts=2", "task=gridworld/5", "belief=set", "imagine=ldm"], "belief.decoder=true"),
+])
+def test_bad_meta_configs_fail_at_start_and_write_nothing(tmp_path, args, message):
+    result = run(str(ROOT / "train.py"), *args, f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path)
+    assert result.returncode == 2 and message in result.stderr
+    assert not (tmp_path / "run").exists()
