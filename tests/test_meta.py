@@ -211,8 +211,9 @@ TINY = ["task=gridworld/5", "task.image_size=16", "meta.rollouts=2", "aux=none",
 
 @pytest.mark.parametrize("heads", [["belief=gru"], ["belief=gru", "belief.decoder=false"], ["belief=set"],
                                    ["belief=gmm", "belief.n_subtasks=4"], ["belief=gru", "imagine=ldm"],
-                                   ["belief=gmm", "belief.n_subtasks=4", "imagine=sdvt"]],
-                         ids=["gru", "rl2", "set", "gmm", "gru-ldm", "gmm-sdvt"])
+                                   ["belief=gmm", "belief.n_subtasks=4", "imagine=sdvt"],
+                                   ["agent=drm", "belief=gru", "agent.dormant_every=2"]],
+                         ids=["gru", "rl2", "set", "gmm", "gru-ldm", "gmm-sdvt", "drm-gru"])
 def test_each_head_trains_and_evaluates_per_rollout(tmp_path, heads):
     run_dir = tmp_path / "run"
     result = run(str(ROOT / "train.py"), *TINY, *heads, f"hydra.run.dir={run_dir}", cwd=tmp_path)

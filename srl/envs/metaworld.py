@@ -90,7 +90,7 @@ def default_params(name: str) -> dict[str, Any]:
     return dict(make_family(name, seed=0).tasks("train")[0].params)
 
 
-class MetaWorldTaskEnv(PixelEnv):
+class MetaWorldTaskEnv(MetaWorldEnv):
     """`metaworld/ml1-<task>` / `metaworld/ml10`: one raw Meta-World v3 env set to a benchmark task (goal hidden
     from the state, as in ML1/ML10; the pixels show what the scene shows). Rendering as MetaWorldEnv: the
     task's camera (corner2), rotated upright, image_size square.
@@ -109,8 +109,9 @@ class MetaWorldTaskEnv(PixelEnv):
         self.task_params: dict[str, Any] | None = None  # the task in effect (set at reset)
         # Build the default task's env class now (action space, GL context); its benchmark only at the first reset.
         self._env = self._build(metaworld.ALL_V3_ENVIRONMENTS[self._pending["env_name"]])
-        super().__init__(self._env.action_space.shape[0], task.image_size, task.action_repeat, task.episode_frames,
-                         seed)
+        # Stepping, rendering and closing are MetaWorldEnv's; the construction is not (a benchmark's env class).
+        PixelEnv.__init__(self, self._env.action_space.shape[0], task.image_size, task.action_repeat,
+                          task.episode_frames, seed)
 
     def _build(self, cls: type) -> gym.Env:
         env = cls(render_mode="rgb_array", camera_name=self._camera, width=self._image_size, height=self._image_size,
@@ -140,18 +141,6 @@ class MetaWorldTaskEnv(PixelEnv):
             self._env_seed = seed
             self._env.seed(seed)
         self._env.reset()
-
-    def _sim_step(self, action: np.ndarray) -> tuple[float, bool, bool, float]:
-        _, reward, _, _, info = self._env.step(action)
-        success = bool(info["success"])
-        return (float(success) if self._sparse else float(reward)), False, success, 1.0
-
-    def _render(self) -> np.ndarray:
-        return upright(self._env.render())
-
-    def _free(self) -> None:
-        self._env.close()
-
 
 def make(task: TaskConfig, render: RenderConfig, seed: int) -> PixelEnv:
     name = task.name.split("/", 1)[1]

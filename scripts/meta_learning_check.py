@@ -1,0 +1,73 @@
+"""Meta-RL learning check on the pixel gridworld (CPU): does a belief beat belief=none on TEST goals, and does
+imagine=ldm help on that out-of-distribution split?
+
+    python scripts/meta_learning_check.py [--seeds 3] [--frames 12000] [--workers 2] [--out DIR] [overrides ...]
+
+Trains belief=none, belief=gru and belief=gru imagine=ldm for each seed (one thread per run, `--workers` runs at
+a time), then scores the last-rollout success on the test goals at the final evaluation with srl.compare
+(IQM and mean with stratified-bootstrap 95% CIs, probability of improvement) and prints its Markdown table.
+The setting is deliberately small (gridworld/5 at 32x32 pixels, 3 rollouts of 20 steps, small networks) so the
+whole check fits about an hour on 2 cores; extra arguments are train.py overrides applied to every run.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+METHODS = {"none": ["belief=none"], "gru": ["belief=gru"], "gru+ldm": ["belief=gru", "imagine=ldm"]}
+COMMON = ["task=gridworld/5", "task.image_size=32", "meta.rollouts=3", "aux=none", "agent.batch_size=64",
+          "agent.hidden_dim=256", "agent.lr=3e-4", "agent.num_seed_frames=1000", "agent.num_expl_steps=500",
+          "task.stddev_duration=6000", "meta.batch=8", "eval_every_frames=2000", "checkpoint_every_frames=4000",
+          "save_video=false", "device=cpu"]
+
+
+def train(run_dir: Path, overrides: list[str]) -> tuple[Path, int, float]:
+    """One train.py run; (run_dir, exit status, minutes)."""
+    start = time.time()
+    with open(run_dir.parent / f"{run_dir.name}.log", "w") as log:
+        code = subprocess.call([sys.executable, str(ROOT / "train.py"), *overrides, f"hydra.run.dir={run_dir}"],
+                               cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+                               env={**os.environ, "OMP_NUM_THREADS": "1"})
+    return run_dir, code, (time.time() - start) / 60
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--frames", type=int, default=12000, help="training frames per run")
+    parser.add_argument("--workers", type=int, default=2, help="runs at a time (one thread each)")
+    parser.add_argument("--out", type=Path, default=None, help="default: runs/meta_check/<time>")
+    parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
+    parser.add_argument("overrides", nargs="*", help="extra train.py overrides for every run")
+    args = parser.parse_args()
+    out = (args.out or ROOT / "runs" / "meta_check" / time.strftime("%Y.%m.%d_%H%M%S")).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(out / f"{method}_s{seed}", [*COMMON, *extra, f"num_train_frames={args.frames}", f"seed={seed}",
+                                         *args.overrides])
+            for seed in range(1, args.seeds + 1) for method, extra in METHODS.items()]
+    print(f"{len(jobs)} runs of {args.frames} frames, {args.workers} at a time, in {out}", flush=True)
+    failed = []
+    with ThreadPoolExecutor(args.workers) as pool:
+        for run_dir, code, minutes in pool.map(lambda job: train(*job), jobs):
+            print(f"  {run_dir.name}: {'ok' if code == 0 else f'exit {code}'} in {minutes:.1f} min", flush=True)
+            if code != 0:
+                failed.append(run_dir.name)
+    if failed:
+        print(f"failed runs (see their .log beside them): {', '.join(failed)}")
+        return 1
+    from srl.compare import compare
+
+    # eval.csv's success_rate of a meta run is the last rollout on the test goals (srl/trainer.py).
+    print(compare([out], out / "compare", metric="success", normalize="success", reps=args.reps,
+                  group_by=["belief", "imagine"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
