@@ -217,6 +217,9 @@ class TrainConfig:
         batch = getattr(self.agent, "batch_size", 0)
         _check(self.replay.capacity >= batch, "replay.capacity", self.replay.capacity,
                f"at least agent.batch_size ({batch})")
+        nstep = getattr(self.agent, "nstep", 1)
+        _check(self.meta.window == 0 or self.meta.window >= self.meta.burn_in + nstep, "meta.window",
+               self.meta.window, f"0 or at least meta.burn_in + agent.nstep ({self.meta.burn_in + nstep})")
         for group in ("belief", "imagine"):
             name = getattr(getattr(self, group), "name", "none")
             _check(name == "none" or self.meta.rollouts > 0, group, name,

@@ -267,6 +267,7 @@ def test_meta_run_logs_rollouts_and_resumes_with_fresh_meta_episode_ids(tmp_path
     (["meta.rollouts=2", "task=dmc/walker_walk"], "unknown task family"),
     (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "imagine=sdvt"], "needs belief=gmm"),
     (["meta.rollouts=2", "task=gridworld/5", "belief=set", "imagine=ldm"], "belief.decoder=true"),
+    (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "meta.window=4", "meta.burn_in=2"], "meta.window"),
 ])
 def test_bad_meta_configs_fail_at_start_and_write_nothing(tmp_path, args, message):
     result = run(str(ROOT / "train.py"), *args, f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path)
