@@ -3,6 +3,9 @@ imagine=ldm help on that out-of-distribution split?
 
     python scripts/meta_learning_check.py [--seeds 3] [--frames 12000] [--workers 2] [--out DIR] [overrides ...]
 
+Runs already in --out are kept (re-running into a run directory resumes or skips it), and the comparison covers
+every run there, at the largest evaluation frame all of them reached (srl.compare's rule).
+
 Trains belief=none, belief=gru and belief=gru imagine=ldm for each seed (one thread per run, `--workers` runs at
 a time), then scores the last-rollout success on the test goals at the final evaluation with srl.compare
 (IQM and mean with stratified-bootstrap 95% CIs, probability of improvement) and prints its Markdown table.
@@ -40,6 +43,7 @@ def train(run_dir: Path, overrides: list[str]) -> tuple[Path, int, float]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--first-seed", type=int, default=1, help="add seeds to an --out that has earlier ones")
     parser.add_argument("--frames", type=int, default=12000, help="training frames per run")
     parser.add_argument("--workers", type=int, default=2, help="runs at a time (one thread each)")
     parser.add_argument("--out", type=Path, default=None, help="default: runs/meta_check/<time>")
@@ -50,7 +54,7 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(out / f"{method}_s{seed}", [*COMMON, *extra, f"num_train_frames={args.frames}", f"seed={seed}",
                                          *args.overrides])
-            for seed in range(1, args.seeds + 1) for method, extra in METHODS.items()]
+            for seed in range(args.first_seed, args.first_seed + args.seeds) for method, extra in METHODS.items()]
     print(f"{len(jobs)} runs of {args.frames} frames, {args.workers} at a time, in {out}", flush=True)
     failed = []
     with ThreadPoolExecutor(args.workers) as pool:
