@@ -17,8 +17,9 @@ L = N_ROLLOUTS * HORIZON
 CELLS = SIZE * SIZE
 GOALS = np.arange(1, CELLS)  # cell index r·SIZE + c; the start (0, 0) is never the goal
 STEPS = np.array(list(MOVES.values()))  # (5, 2); index 0 is stay
-TRAIN_STEPS = 600
-DECODER_TV = 0.25  # the brief asked 0.15; 600 steps reach 0.199 (uniform guess: 0.369)
+TRAIN_STEPS = 800
+DECAY = 0.3  # the last 30% of the steps decay every learning rate linearly to 5%
+TASK_TV, DECODER_TV = 0.08, 0.15  # seed 0 reaches 0.04 and 0.09 (seeds 1–5: ≤ 0.047, ≤ 0.110); uniform 0.369
 
 
 def meta_episodes(n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -59,15 +60,19 @@ def tv(p: torch.Tensor, q: torch.Tensor) -> float:
 
 
 def decoder_posterior(decoder, mu: torch.Tensor) -> torch.Tensor:
-    """p(g | b) ∝ r̂(b, s = g, stay, s' = g) over the 8 goals: the best MSE prediction of r at s' = g is P(goal = g).
+    """p(g | b) ∝ r̂(b, s' = g) over the 8 goals, r̂ read under the dropout mask that keeps only z_{t+1}.
 
-    Inputs are scaled by 1/(1 − p_drop), the decoder's view of a transition its dropout keeps.
+    Trained by MSE under inverted dropout, the decoder predicts E[r | b, the kept inputs]. The mask that keeps
+    z_{t+1} = g (scaled by 1/(1 − p_drop), as dropout scales what it keeps) and drops z_t and a_t (zeros) is
+    the one every training transition into g can take, whatever its z_t and a_t; since r = 1[s' = g*] and the
+    walk does not depend on the goal, E[r | b, s' = g] = P(g* = g | b). Keeping a made-up (z_t, a_t) too (say
+    g, stay) would read a mask (p/(1 − p))² ≈ 5× rarer in training, and learnt from that one transition only.
     """
-    keep = 1 / (1 - decoder.p_drop)
-    cell, stay = torch.eye(CELLS) * keep, torch.eye(len(STEPS))[0] * keep
+    keep = torch.eye(CELLS) / (1 - decoder.p_drop)
     lead = mu.shape[:2]
-    r_hat = torch.stack([decoder(mu, cell[g].expand(*lead, -1), stay.expand(*lead, -1), cell[g].expand(*lead, -1),
-                                 dropout=False).squeeze(-1) for g in GOALS], -1).clamp(min=1e-6)  # (n, L+1, 8)
+    z, a = torch.zeros(*lead, CELLS), torch.zeros(*lead, len(STEPS))
+    r_hat = torch.stack([decoder(mu, z, a, keep[g].expand(*lead, -1), dropout=False).squeeze(-1) for g in GOALS],
+                        -1).clamp(min=1e-6)  # (n, L+1, 8)
     return r_hat / r_hat.sum(-1, keepdim=True)
 
 
@@ -81,6 +86,10 @@ def test_trained_gru_belief_approaches_the_bayes_posterior():
     rest = [p for p in head.parameters() if all(p is not q for q in decoder)] + list(task_head.parameters())
     # The decoder's signal is sparse (one visited cell per step, 30% of them kept): give it a larger step.
     opt = torch.optim.Adam([{"params": rest}, {"params": decoder, "lr": 1.5e-2}], lr=5e-3)
+    # The decoder regresses Bernoulli rewards at a large step; decaying it at the end averages out that noise
+    # (the posterior it implies swung by ±0.03 TV from one hundred steps to the next at a constant rate).
+    hold = (1 - DECAY) * TRAIN_STEPS
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1 - 0.95 * max(0.0, i - hold) / (TRAIN_STEPS - hold))
     mask = torch.ones(128, L)
     for _ in range(TRAIN_STEPS):
         ep = meta_episodes(128, rng)
@@ -93,6 +102,7 @@ def test_trained_gru_belief_approaches_the_bayes_posterior():
         opt.zero_grad()
         (ce + elbo).backward()
         opt.step()
+        sched.step()
 
     ep = meta_episodes(1000, np.random.default_rng(1))
     exact = torch.from_numpy(exact_posterior(ep)).float()
@@ -103,5 +113,5 @@ def test_trained_gru_belief_approaches_the_bayes_posterior():
     uniform = torch.full_like(exact, 1 / len(GOALS))
     print(f"TV task head {tv(implied, exact):.4f}, decoder {tv(decoded, exact):.4f}, "
           f"uniform {tv(uniform, exact):.4f}")
-    assert tv(implied, exact) < 0.08
+    assert tv(implied, exact) < TASK_TV
     assert tv(decoded, exact) < DECODER_TV
