@@ -200,8 +200,8 @@ def poison(trainer: Trainer, bad_updates, where: str = "loss") -> None:
         count["n"] += 1
         return real_update(*args, **kwargs)
 
-    def heads(z, action):
-        q1, q2 = real_heads(z, action)
+    def heads(z, action, context=None):
+        q1, q2 = real_heads(z, action, context)
         return (q1 * float("nan"), q2) if where == "loss" and bad_updates(count["n"]) else (q1, q2)
 
     def gradient_hook(grad):
