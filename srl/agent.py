@@ -101,6 +101,16 @@ class DrQV2Agent:
         self.belief_opt = make_adam(self.belief.parameters(), belief_cfg.lr) if self.belief is not None else None
         self.skipped_updates = 0  # updates dropped because a loss or gradient was not finite
 
+    def compile(self) -> None:
+        """torch.compile the actor's and critics' trunks and MLPs in place (state_dict keys unchanged).
+
+        Only these plain Sequentials: the encoder's fused oneDNN conv+ReLU is already one kernel per layer, and
+        the update calls trunk and heads separately, so compiling whole modules' forward would miss them.
+        """
+        for net in (self.actor.trunk, self.actor.policy, self.critic.trunk, self.critic.q1, self.critic.q2,
+                    self.critic_target.trunk, self.critic_target.q1, self.critic_target.q2):
+            net.compile()
+
     # What the replay must return for this agent (T-step sequences, future observations).
     @property
     def seq_len(self) -> int:

@@ -66,14 +66,19 @@ _FLOP_FORMULAS = ({torch.ops.mkldnn._convolution_pointwise: _fused_conv_flops}
                   if hasattr(torch.ops.mkldnn, "_convolution_pointwise") else {})
 
 
-def time_updates(aux: str, precision: str, batch_size: int, updates: int, warmup: int) -> dict:
+def time_updates(aux: str, precision: str, batch_size: int, updates: int, warmup: int,
+                 compiled: bool = False) -> dict:
     """Seconds per update (median and interquartile range), FLOPs per update and peak RSS so far."""
     torch.manual_seed(0)
     agent = DrQV2Agent(OBS_SHAPE, ACTION_DIM, AgentConfig(batch_size=batch_size), REGISTRY[aux][0](),
                        TaskConfig(name="dmc/bench"), DynamicsConfig(), torch.device("cpu"), precision)
+    if compiled:
+        agent.compile()
     batch = synthetic_batch(agent, batch_size)
+    start = time.perf_counter()
     for _ in range(warmup):
         agent.update(batch, step=10**6)
+    warmup_s = time.perf_counter() - start
     with FlopCounterMode(display=False, custom_mapping=_FLOP_FORMULAS) as counter:
         agent.update(batch, step=10**6)
     times = []
@@ -83,7 +88,8 @@ def time_updates(aux: str, precision: str, batch_size: int, updates: int, warmup
         times.append(time.perf_counter() - start)
     q = statistics.quantiles(times, n=4) if len(times) > 1 else [times[0]] * 3
     median = statistics.median(times)
-    return {"aux": aux, "precision": precision, "batch": batch_size, "median_s": median, "iqr_s": q[2] - q[0],
+    return {"aux": aux, "precision": precision, "batch": batch_size, "compiled": compiled, "warmup_s": warmup_s,
+            "median_s": median, "iqr_s": q[2] - q[0],
             "min_s": min(times), "gflop": counter.get_total_flops() / 1e9,
             "gflops": counter.get_total_flops() / median / 1e9,
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
@@ -175,6 +181,8 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--updates", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--compile", choices=("off", "on", "both"), default="off",
+                        help="time the updates with torch.compile'd actor and critic MLPs too (both: side by side)")
     parser.add_argument("--env-task", default="dmc/walker_walk")
     parser.add_argument("--env-steps", type=int, default=300)
     parser.add_argument("--e2e-frames", type=int, default=2000, help="0 skips the end-to-end run")
@@ -195,18 +203,24 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
     print(f"matmul peak (2048², this run): fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
+    compiles = {"off": [False], "on": [True], "both": [False, True]}[args.compile]
     rows = [time_updates_isolated(aux=aux, precision=precision, batch_size=args.batch, updates=args.updates,
-                                  warmup=args.warmup)
-            for precision in args.precision.split(",") for aux in args.aux.split(",")]
-    base = {r["precision"]: r["median_s"] for r in rows if r["aux"] == "none"}
-    print("\n| aux | precision | batch | update s (median) | IQR s | vs none | GFLOP/update | GFLOP/s "
-          "| % of matmul peak | peak RSS MiB |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+                                  warmup=args.warmup, compiled=compiled)
+            for precision in args.precision.split(",") for aux in args.aux.split(",") for compiled in compiles]
+    # "vs none" compares with aux=none at the same precision, eager; "vs eager" with the same row uncompiled.
+    base = {r["precision"]: r["median_s"] for r in rows if r["aux"] == "none" and not r["compiled"]}
+    eager = {(r["aux"], r["precision"]): r["median_s"] for r in rows if not r["compiled"]}
+    print("\n| aux | precision | batch | compile | update s (median) | IQR s | vs none | vs eager | warm-up s "
+          "| GFLOP/update | GFLOP/s | % of matmul peak | peak RSS MiB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    nan = float("nan")
     for r in rows:
-        ratio = r["median_s"] / base[r["precision"]] if r["precision"] in base else float("nan")
-        print(f"| {r['aux']} | {r['precision']} | {r['batch']} | {r['median_s']:.3f} | {r['iqr_s']:.3f} | "
-              f"{ratio:.2f}x | {r['gflop']:.1f} | {r['gflops']:.0f} | "
-              f"{100 * r['gflops'] / peaks[r['precision']]:.0f}% | {r['peak_rss_mib']:.0f} |")
+        ratio = r["median_s"] / base.get(r["precision"], nan)
+        vs_eager = r["median_s"] / eager.get((r["aux"], r["precision"]), nan)
+        print(f"| {r['aux']} | {r['precision']} | {r['batch']} | {'on' if r['compiled'] else 'off'} | "
+              f"{r['median_s']:.3f} | {r['iqr_s']:.3f} | {ratio:.2f}x | {vs_eager:.2f}x | {r['warmup_s']:.1f} | "
+              f"{r['gflop']:.1f} | {r['gflops']:.0f} | {100 * r['gflops'] / peaks[r['precision']]:.0f}% | "
+              f"{r['peak_rss_mib']:.0f} |")
     print(f"\nreplay bytes per transition (84x84 RGB, 500-step episodes): {bytes_per_transition():,.0f}")
     backend = setup_gl("auto")  # env_fps needs a concrete backend (MUJOCO_GL has no "auto")
     for fast in (False, True):

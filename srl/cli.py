@@ -71,26 +71,23 @@ def _diff(a: dict, b: dict, prefix: str = "") -> list[str]:
 
 def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[object, str]:
     """The validated config and its YAML: a new run's, or the stored one of the run being resumed."""
-    from srl.config import config_from_yaml
+    from srl.config import config_from_yaml, typed_config
 
     stored = run_dir / "config.yaml"
     composed = OmegaConf.to_yaml(cfg, resolve=True)
-    if cfg.resume is not None:
-        if not stored.is_file():
-            raise UserError(f"resume={cfg.resume}: no config.yaml there, so it is not an srl run directory.")
-        text = stored.read_text()
-    elif stored.is_file():
-        text = stored.read_text()
-        old = OmegaConf.to_container(OmegaConf.create(text))
-        new = OmegaConf.to_container(OmegaConf.create(composed))
-        old.pop("resume", None), new.pop("resume", None)
-        changed = _diff(old, new)
-        if changed:
-            raise UserError(f"{run_dir} already holds a run with a different config ({'; '.join(changed)}). "
-                            f"Choose a new run directory, or resume it unchanged with resume={run_dir}.")
-    else:
-        text = composed
+    if cfg.resume is not None and not stored.is_file():
+        raise UserError(f"resume={cfg.resume}: no config.yaml there, so it is not an srl run directory.")
+    text = stored.read_text() if stored.is_file() else composed
     try:
+        if cfg.resume is None and stored.is_file():
+            # Both with their schema defaults filled in: a key added to srl since the run started is no change.
+            old = OmegaConf.to_container(typed_config(text))
+            new = OmegaConf.to_container(typed_config(composed))
+            old.pop("resume", None), new.pop("resume", None)
+            changed = _diff(old, new)
+            if changed:
+                raise UserError(f"{run_dir} already holds a run with a different config ({'; '.join(changed)}). "
+                                f"Choose a new run directory, or resume it unchanged with resume={run_dir}.")
         config = config_from_yaml(text)
         if config.is_meta:
             from srl.tasks import make_family

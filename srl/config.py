@@ -24,7 +24,7 @@ class TaskConfig:
     episode_frames: int = 1000  # simulator steps per episode (agent steps × action_repeat)
     discount: float = 0.99
     camera: str = ""  # suite default when empty
-    reward_mode: str = "dense"  # dense | sparse (suites that offer both)
+    reward_mode: str = "dense"  # dense | sparse (suites that offer both); gridworld also varibad
     num_train_frames: int = 3_100_000
     stddev_init: float = 1.0
     stddev_final: float = 0.1
@@ -38,7 +38,10 @@ class TaskConfig:
                     "stddev_duration"):
             _check(getattr(self, key) > 0, f"task.{key}", getattr(self, key), "a positive integer")
         _check(0.0 < self.discount <= 1.0, "task.discount", self.discount, "in (0, 1]")
-        _check(self.reward_mode in ("dense", "sparse"), "task.reward_mode", self.reward_mode, "dense or sparse")
+        _check(self.reward_mode in ("dense", "sparse", "varibad"), "task.reward_mode", self.reward_mode,
+               "dense or sparse (gridworld: sparse or varibad)")
+        _check(self.reward_mode != "varibad" or self.suite == "gridworld", "task.reward_mode", self.reward_mode,
+               "dense or sparse: varibad is a gridworld reward")
         _check(self.stddev_init >= self.stddev_final >= 0.0, "task.stddev_final", self.stddev_final,
                "in [0, stddev_init]")
 
@@ -192,6 +195,7 @@ class TrainConfig:
     seed: int = 1
     device: str = "auto"  # auto = cuda when available, else cpu
     precision: str = "fp32"  # fp32 | bf16 (autocast for convs and matmuls)
+    compile: bool = False  # torch.compile the actor's and critics' MLPs (the encoder's convs stay eager)
     num_train_frames: Optional[int] = None  # None = the task's schedule
     eval_every_frames: int = 10_000
     num_eval_episodes: int = 10
@@ -209,6 +213,9 @@ class TrainConfig:
         _check(self.device == "auto" or self.device.split(":")[0] in ("cpu", "cuda"), "device", self.device,
                "auto, cpu or cuda[:N]")
         _check(self.precision in ("fp32", "bf16"), "precision", self.precision, "fp32 or bf16")
+        # DrM's dormant-ratio forward hooks come and go every few updates: each would recompile the networks.
+        _check(not self.compile or getattr(self.agent, "name", "") != "drm", "compile", self.compile,
+               "false with agent=drm (its dormant-ratio hooks would recompile the networks)")
         for key in ("eval_every_frames", "checkpoint_every_frames", "log_every_updates"):
             _check(getattr(self, key) > 0, key, getattr(self, key), "a positive integer")
         _check(self.num_eval_episodes >= 0, "num_eval_episodes", self.num_eval_episodes, "zero or positive")
@@ -260,6 +267,13 @@ def config_from_yaml(text: str) -> TrainConfig:
     """Rebuild a validated TrainConfig from the resolved YAML a run directory or checkpoint carries."""
     from omegaconf import OmegaConf
 
+    return OmegaConf.to_object(typed_config(text))
+
+
+def typed_config(text: str):
+    """The YAML merged into its schemas (a DictConfig): keys it lacks, e.g. from an older srl, get their defaults."""
+    from omegaconf import OmegaConf
+
     from srl import belief, losses
 
     raw = OmegaConf.create(text)
@@ -273,7 +287,7 @@ def config_from_yaml(text: str) -> TrainConfig:
     for key, schema in (("agent", agent_schema), ("aux", aux_schema), ("task", TaskConfig), ("belief", belief_schema),
                         ("imagine", imagine_schema)):
         typed[key] = OmegaConf.structured(schema)
-    return OmegaConf.to_object(OmegaConf.merge(typed, raw))
+    return OmegaConf.merge(typed, raw)
 
 
 @dataclass

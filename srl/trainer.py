@@ -32,8 +32,11 @@ AGENTS: dict[str, type[DrQV2Agent]] = {"drqv2": DrQV2Agent, "drm": DrMAgent}
 
 def make_agent(cfg: TrainConfig, obs_shape: tuple[int, ...], action_dim: int) -> DrQV2Agent:
     belief = cfg.belief if cfg.is_meta and cfg.belief.name != "none" else None
-    return AGENTS[cfg.agent.name](obs_shape, action_dim, cfg.agent, cfg.aux, cfg.task, cfg.dynamics,
-                                  resolve_device(cfg.device), cfg.precision, belief, cfg.imagine)
+    agent = AGENTS[cfg.agent.name](obs_shape, action_dim, cfg.agent, cfg.aux, cfg.task, cfg.dynamics,
+                                   resolve_device(cfg.device), cfg.precision, belief, cfg.imagine)
+    if cfg.compile:
+        agent.compile()
+    return agent
 
 
 def eval_tasks(family: TaskFamily, split: str, count: int) -> list[Task]:

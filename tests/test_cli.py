@@ -2,6 +2,7 @@
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -125,6 +126,7 @@ def test_corrupt_checkpoint_is_refused_and_kept(trained_run, tmp_path):
     ("replay.capacity=8", "replay.capacity=8 is invalid"),
     ("task=dmc/walker_wakl", "Did you mean: dmc/walker_walk"),
     ("precision=fp8", "precision"),
+    ("task.reward_mode=shaped", "task.reward_mode"),
 ])
 def test_bad_input_fails_clearly_and_writes_nothing(tmp_path, override, message):
     run_dir = tmp_path / "existing"
@@ -135,6 +137,21 @@ def test_bad_input_fails_clearly_and_writes_nothing(tmp_path, override, message)
     assert message in result.stderr, result.stderr[-2000:]
     assert "Traceback" not in result.stderr
     assert [p.name for p in run_dir.iterdir()] == ["notes.txt"]
+
+
+def test_run_from_an_older_srl_resumes_in_place(trained_run, tmp_path):
+    """A run whose config.yaml predates a new key (here `compile`) is the same run when the key is at its default."""
+    run_dir = tmp_path / "old"
+    shutil.copytree(trained_run, run_dir)
+    config = run_dir / "config.yaml"
+    config.write_text("".join(line for line in config.read_text().splitlines(True) if not line.startswith("compile:")))
+    result = run("train.py", *TINY, "aux=srl", "num_train_frames=300", "eval_every_frames=150",
+                 "checkpoint_every_frames=100", f"hydra.run.dir={run_dir}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "resumed from" in result.stdout + result.stderr
+    changed = run("train.py", *TINY, "aux=srl", "num_train_frames=300", "eval_every_frames=150",
+                  "checkpoint_every_frames=100", "compile=true", f"hydra.run.dir={run_dir}")
+    assert changed.returncode == 2 and "compile: False (run) vs True (now)" in changed.stderr, changed.stderr
 
 
 def test_changed_config_in_existing_run_is_refused(trained_run):

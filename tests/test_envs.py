@@ -130,6 +130,20 @@ def test_gridworld_episode_length_and_seeded_goals():
     assert len(drawn) > 5 and (0, 0) not in drawn  # sampled from all cells but the start
 
 
+def test_gridworld_varibad_reward_mode():
+    env = make_env(TaskConfig(**{**task_preset("gridworld/5"), "reward_mode": "varibad"}), RenderConfig(), seed=0)
+    env.unwrapped.set_goal((0, 1))
+    env.reset(seed=0)
+    rewards = [env.step(np.array([0.0, 0.0], np.float32))[1]]  # stay on the start cell
+    for _ in range(3):  # onto the goal, then stay: it pays every step and the episode goes on
+        _, r, term, _, info = env.step(np.array([1.0 if not rewards[1:] else 0.0, 0.0], np.float32))
+        rewards.append(r)
+        assert not term and info["success"]
+    assert rewards == [pytest.approx(-0.1), 1.0, 1.0, 1.0]
+    with pytest.raises(ValueError, match="varibad is a gridworld reward"):
+        TaskConfig(name="dmc/walker_walk", reward_mode="varibad")
+
+
 def test_frame_stack_newest_last_and_first_repeated():
     env = make_env(TaskConfig(name="gridworld/5", frame_stack=3, episode_frames=10, action_repeat=1),
                    RenderConfig(), seed=0)

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 
 import srl.agent as agent_module
 from srl.agent import DrQV2Agent
-from srl.config import AgentConfig, DynamicsConfig, TaskConfig
+from srl.config import AgentConfig, DrMConfig, DynamicsConfig, TaskConfig, TrainConfig
 from srl.losses import REGISTRY
 from srl.nets import conv_relu
 
@@ -97,3 +97,26 @@ def test_fused_adam_matches_reference_adam(monkeypatch):
     for name in ("encoder", "actor", "critic"):
         for p, q in zip(getattr(fused, name).parameters(), getattr(reference, name).parameters()):
             torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+
+
+def test_compiled_networks_match_eager():
+    """compile=true: the same losses, gradients and state_dict keys as eager (a checkpoint loads into either)."""
+    eager = agent(image=32)
+    compiled = copy.deepcopy(eager)
+    compiled.compile()
+    assert compiled.critic.q1._compiled_call_impl is not None  # the option reached the networks
+    for name, module in eager.modules().items():
+        assert compiled.modules()[name].state_dict().keys() == module.state_dict().keys(), name
+    data = batch(8, 32)
+    m_eager, m_compiled = frozen_update(eager, data), frozen_update(compiled, data)
+    for key in ("critic_loss", "actor_loss", "critic_target_q"):
+        assert m_compiled[key] == pytest.approx(m_eager[key], rel=1e-4), key
+    for name in ("encoder", "critic", "actor"):
+        torch.testing.assert_close(flat_grad(getattr(compiled, name)), flat_grad(getattr(eager, name)),
+                                   rtol=1e-3, atol=1e-5)
+
+
+def test_compile_is_refused_with_drm():
+    with pytest.raises(ValueError, match="compile=True is invalid.*agent=drm"):
+        TrainConfig(agent=DrMConfig(), aux={"name": "none"}, task=TaskConfig(name="gridworld/5"),
+                    belief={"name": "none"}, imagine={"name": "none"}, compile=True)

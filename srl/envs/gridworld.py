@@ -117,4 +117,8 @@ class GridWorld(PixelEnv):
 
 
 def make(task: TaskConfig, render: RenderConfig, seed: int) -> PixelEnv:
-    return GridWorld(int(task.name.split("/", 1)[1]), task.episode_frames, task.image_size, seed=seed)
+    """reward_mode sparse: 1 at the goal, which ends the episode. varibad: −0.1 per step off the goal and 1 per
+    step on it, never ending early (VariBAD's gridworld, where returning to a found goal is what pays)."""
+    varibad = task.reward_mode == "varibad"
+    return GridWorld(int(task.name.split("/", 1)[1]), task.episode_frames, task.image_size, seed=seed,
+                     step_penalty=0.1 if varibad else 0.0, terminate_on_goal=not varibad)
