@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
-from omegaconf import MISSING
+from omegaconf import MISSING, DictConfig
 
 
 def _check(ok: bool, key: str, value: Any, want: str) -> None:
@@ -270,7 +270,7 @@ def config_from_yaml(text: str) -> TrainConfig:
     return OmegaConf.to_object(typed_config(text))
 
 
-def typed_config(text: str):
+def typed_config(text: str) -> DictConfig:
     """The YAML merged into its schemas (a DictConfig): keys it lacks, e.g. from an older srl, get their defaults."""
     from omegaconf import OmegaConf
 
