@@ -7,9 +7,9 @@ Runs already in --out are kept (re-running into a run directory resumes or skips
 every run there, at the largest evaluation frame all of them reached (srl.compare's rule).
 
 Trains belief=none, belief=gru and belief=gru imagine=ldm for each seed (one thread per run, `--workers` runs at
-a time), then scores the last-rollout return on the test goals at the final evaluation with srl.compare (IQM and mean
-with stratified-bootstrap 95% CIs, probability of improvement) and prints its Markdown table, then the same
-for success. The setting is deliberately small (gridworld/5 at 32x32 pixels, 3 rollouts of 20 steps, small
+a time), then scores the last-rollout return on the test goals at the final evaluation with srl.compare (IQM
+and mean with stratified-bootstrap 95% CIs, probability of improvement) and prints its Markdown table, then the
+same for success. The setting is deliberately small (gridworld/5 at 32x32 pixels, 3 rollouts of 20 steps, small
 networks) so the whole check fits about an hour on 2 cores; extra arguments are train.py overrides applied to
 every run. The reward is VariBAD's (task.reward_mode=varibad: −0.1 per step, 1 per step on the goal, no early
 end), so a return counts how soon the goal is found and returned to; a memoryless agent cannot stay on a goal
@@ -28,8 +28,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # srl.compare, also when srl is not installed
 METHODS = {"none": ["belief=none"], "gru": ["belief=gru"], "gru+ldm": ["belief=gru", "imagine=ldm"]}
-COMMON = ["task=gridworld/5", "task.image_size=32", "task.reward_mode=varibad", "meta.rollouts=3", "aux=none", "agent.batch_size=64",
-          "agent.hidden_dim=256", "agent.lr=3e-4", "agent.num_seed_frames=1000", "agent.num_expl_steps=500",
+COMMON = ["task=gridworld/5", "task.image_size=32", "task.reward_mode=varibad", "meta.rollouts=3", "aux=none",
+          "agent.batch_size=64", "agent.hidden_dim=256", "agent.lr=3e-4", "agent.num_seed_frames=1000", "agent.num_expl_steps=500",
           "task.stddev_duration=6000", "meta.batch=8", "eval_every_frames=2000", "checkpoint_every_frames=4000",
           "save_video=false", "device=cpu"]
 
