@@ -30,8 +30,8 @@ sys.path.insert(0, str(ROOT))  # srl.compare, also when srl is not installed
 METHODS = {"none": ["belief=none"], "gru": ["belief=gru"], "gru+ldm": ["belief=gru", "imagine=ldm"]}
 COMMON = ["task=gridworld/5", "task.image_size=32", "task.reward_mode=varibad", "meta.rollouts=3", "aux=none",
           "agent.batch_size=64", "agent.hidden_dim=256", "agent.lr=3e-4", "agent.num_seed_frames=1000",
-          "agent.num_expl_steps=500", "task.stddev_duration=6000", "meta.batch=8", "eval_every_frames=2000", "checkpoint_every_frames=4000",
-          "save_video=false", "device=cpu"]
+          "agent.num_expl_steps=500", "task.stddev_duration=6000", "meta.batch=8", "eval_every_frames=2000",
+          "checkpoint_every_frames=4000", "save_video=false", "device=cpu"]
 
 
 def train(run_dir: Path, overrides: list[str]) -> tuple[Path, int, float]:
