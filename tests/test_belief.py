@@ -125,6 +125,21 @@ def test_loss_is_finite_and_trains_head_and_decoder(name, decoder):
         assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.decoder.parameters())
 
 
+@pytest.mark.parametrize("name", ["gru", "set", "gmm"])
+def test_loss_from_given_states_equals_loss_from_the_sequence(name):
+    # The learner passes the states it read the policy's beliefs from, so the head runs once per update.
+    head = heads(n_prefixes=4)[name].eval()  # eval: gmm's running composition stays put between the two
+    seq, mask = transitions(3, 6), torch.ones(3, 6)
+    mask[1, 2:] = 0
+    torch.manual_seed(6)
+    expected, _ = head.loss(seq, mask)
+    states = head.states(seq, mask)
+    torch.manual_seed(6)
+    got, _ = head.loss(seq, mask, states)
+    torch.testing.assert_close(got, expected)
+    torch.testing.assert_close(head.belief(states), head(seq, mask))
+
+
 def test_policy_input_is_detached_only_when_the_elbo_trains_the_head():
     seq, mask = transitions(2, 3), torch.ones(2, 3)
     with_decoder, critic_trained = heads()["gru"], heads(decoder=False)["gru"]
@@ -139,7 +154,7 @@ def test_gru_kl_regulariser_is_between_consecutive_prefixes():
     seq, mask = transitions(2, 5), torch.ones(2, 5)
     mu, logvar = head(seq, mask)
     prefix = torch.tensor([[0, 3], [5, 1]])
-    _, reg, _ = head.elbo_terms(seq, mask, prefix)
+    _, reg, _ = head.elbo_terms(head.states(seq, mask), prefix)
     var = logvar.exp()
     for b, t in [(0, 0), (0, 3), (1, 5), (1, 1)]:
         # q_{-1} = N(0, I)
@@ -171,7 +186,7 @@ def test_gmm_regulariser_adds_the_categorical_and_occupancy_terms():
     torch.manual_seed(5)
     head = make_belief(GMMConfig(n_subtasks=3, kl_weight=0.0, cat_coef=2.0, occ_coef=3.0), D, A, "dmc")
     seq, mask, prefix = transitions(2, 4), torch.ones(2, 4), torch.tensor([[0, 2], [4, 4]])
-    _, reg, _ = head.elbo_terms(seq, mask, prefix)
+    _, reg, _ = head.elbo_terms(head.states(seq, mask), prefix)
     h = head.rnn(seq, mask).gather(1, prefix.unsqueeze(-1).expand(-1, -1, head.cfg.hidden_dim))
     q = head.y_logits(h).softmax(-1)
     expected = 2.0 * (q * (3 * q).log()).sum(-1) + 3.0 * (q * occupancy_coefficients(3).float()).sum(-1)

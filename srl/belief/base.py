@@ -99,7 +99,7 @@ class BeliefHead(nn.Module):
         raise NotImplementedError
 
     def belief(self, state: Any) -> Belief:
-        """The belief a state holds (of init(): the prior)."""
+        """The belief a state holds (of init(): the prior); elementwise over leading dims, as of states()."""
         raise NotImplementedError
 
     def step(self, state: Any, z: Tensor, action: Tensor, reward: Tensor, z_next: Tensor,
@@ -107,23 +107,28 @@ class BeliefHead(nn.Module):
         """One transition per row (z (B, D), action (B, A), reward (B, 1)); rows with mask 0 keep their state."""
         raise NotImplementedError
 
+    def states(self, seq: Transitions, mask: Tensor) -> Any:
+        """The state after every prefix: mask (B, L) -> states with leading dims (B, L+1), index 0 init()'s."""
+        raise NotImplementedError
+
     def forward(self, seq: Transitions, mask: Tensor) -> Belief:
         """Beliefs after every prefix: mask (B, L) -> mu, logvar (B, L+1, d), index 0 the prior."""
+        return self.belief(self.states(seq, mask))
+
+    def elbo_terms(self, states: Any, prefix: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        """Of states() at prefix indices (B, P): belief samples (B, P, d), regulariser (B, P), parts to log."""
         raise NotImplementedError
 
-    def elbo_terms(self, seq: Transitions, mask: Tensor, prefix: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
-        """At prefix indices (B, P): belief samples (B, P, d), regulariser (B, P) and its parts to log."""
-        raise NotImplementedError
-
-    def loss(self, seq: Transitions, mask: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def loss(self, seq: Transitions, mask: Tensor, states: Any = None) -> tuple[Tensor, dict[str, Tensor]]:
         """Scalar −ELBO: Σ_j (r̂(b_t, z_j, a_j, z_{j+1}) − r_j)² over the whole meta-episode + regulariser.
 
         Averaged over n_prefixes uniform prefixes t ∈ 0..len per row; without a decoder only the regulariser.
+        `states` is states(seq, mask) when the caller has it already (the policy's beliefs come from it too).
         """
         lengths = mask.sum(1, keepdim=True)  # (B, 1)
         prefix = (torch.rand(mask.shape[0], self.cfg.n_prefixes, device=mask.device) * (lengths + 1)).long()
         prefix = prefix.clamp(max=mask.shape[1])  # (B, P); rand < 1 keeps it ≤ len, the clamp guards rounding
-        samples, reg, metrics = self.elbo_terms(seq, mask, prefix)
+        samples, reg, metrics = self.elbo_terms(self.states(seq, mask) if states is None else states, prefix)
         loss = reg.mean()
         if self.decoder is not None:
             # Every prefix's sample decodes every transition, each decode with its own dropout mask (sharing one

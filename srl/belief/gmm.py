@@ -71,8 +71,8 @@ class GMMBelief(RecurrentBelief):
     def _belief(self, h: Tensor) -> Belief:
         return self._z(h, self.y_logits(h).softmax(-1))
 
-    def elbo_terms(self, seq: Transitions, mask: Tensor, prefix: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
-        h = at_prefix(self.rnn(seq, mask), prefix)  # (B, P, H)
+    def elbo_terms(self, states: Tensor, prefix: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        h = at_prefix(states, prefix)  # (B, P, H)
         logits = self.y_logits(h)  # (B, P, K)
         y = F.gumbel_softmax(logits, tau=self.cfg.gumbel_tau)
         mu, logvar = self._z(h, y)

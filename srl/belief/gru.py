@@ -63,8 +63,8 @@ class RecurrentBelief(BeliefHead):
         state = self.rnn.step(state, action, reward, z_next, mask)
         return state, self._belief(state)
 
-    def forward(self, seq: Transitions, mask: Tensor) -> Belief:
-        return self._belief(self.rnn(seq, mask))
+    def states(self, seq: Transitions, mask: Tensor) -> Tensor:
+        return self.rnn(seq, mask)
 
 
 class GRUBelief(RecurrentBelief):
@@ -78,8 +78,8 @@ class GRUBelief(RecurrentBelief):
         mu, logvar = self.head(h).chunk(2, -1)
         return mu, logvar
 
-    def elbo_terms(self, seq: Transitions, mask: Tensor, prefix: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
-        mu, logvar = self(seq, mask)  # (B, L+1, d)
+    def elbo_terms(self, states: Tensor, prefix: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        mu, logvar = self.belief(states)  # (B, L+1, d)
         # q_{-1} = N(0, I): the prior belief itself is pulled toward the standard normal.
         prev_mu = torch.cat([torch.zeros_like(mu[:, :1]), mu[:, :-1]], 1)
         prev_logvar = torch.cat([torch.zeros_like(logvar[:, :1]), logvar[:, :-1]], 1)

@@ -76,14 +76,15 @@ class BeliefLearner(nn.Module):
                           action=batch["meta_action"], reward=batch["meta_reward"].unsqueeze(-1),
                           z_next=_rows(latent, torch.arange(num_meta, device=index.device), index + 1))
         mask = batch["meta_mask"]  # (M, W)
-        beliefs = self.head.policy_input(self.head(seq, mask))  # (M, W+1, 2d)
+        states = self.head.states(seq, mask)  # one pass for the policy's beliefs and the ELBO
+        beliefs = self.head.policy_input(self.head.belief(states))  # (M, W+1, 2d)
         valid = torch.arange(mask.shape[1] + 1, device=mask.device) <= mask.sum(1, keepdim=True)  # (M, W+1)
         self.norm.update(beliefs[valid])
         contexts = self.norm(beliefs)
         row, prefix, next_prefix = batch["meta_row"].long(), batch["prefix"].long(), batch["next_prefix"].long()
         context, next_context = _rows(contexts, row, prefix), _rows(contexts, row, next_prefix).detach()
         reward = batch["reward"]
-        loss, metrics = self.head.loss(seq, mask)
+        loss, metrics = self.head.loss(seq, mask, states)
         if self.imaginer is not None:
             with torch.no_grad():
                 imagined = self._imagine(seq, mask, batch["meta_task"])

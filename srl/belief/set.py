@@ -51,18 +51,15 @@ class SetBelief(BeliefHead):
         state = (state[0] + weight, state[1] + weight * mu)
         return state, self._belief(state)
 
-    def _natural(self, seq: Transitions, mask: Tensor) -> NaturalParams:
+    def states(self, seq: Transitions, mask: Tensor) -> NaturalParams:
         """(Λ, η) for every prefix (B, L+1, d); the prefix sums are cumulative sums of the masked factors."""
         mu, var = self.factors(seq.z, seq.action, seq.reward, seq.z_next)  # (B, L, d)
         weight = mask.unsqueeze(-1) / var
         zero = torch.zeros_like(weight[:, :1])
         return 1.0 + torch.cat([zero, weight.cumsum(1)], 1), torch.cat([zero, (weight * mu).cumsum(1)], 1)
 
-    def forward(self, seq: Transitions, mask: Tensor) -> Belief:
-        return self._belief(self._natural(seq, mask))
-
-    def elbo_terms(self, seq: Transitions, mask: Tensor, prefix: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
-        precision, eta = self._natural(seq, mask)
+    def elbo_terms(self, states: NaturalParams, prefix: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        precision, eta = states
         mu, logvar = self._belief((at_prefix(precision, prefix), at_prefix(eta, prefix)))  # (B, P, d)
         kl = gaussian_kl(mu, logvar, torch.zeros_like(mu), torch.zeros_like(logvar))  # (B, P)
         return rsample(mu, logvar), self.cfg.kl_weight * kl, {"belief_kl": kl.mean()}
