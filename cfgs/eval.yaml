@@ -11,7 +11,9 @@ video: false
 task: null  # evaluate on another task with the same observation and action shapes
 device: auto
 seed: 0
-meta_tasks: 0  # meta-RL checkpoints: tasks per split (0 = all), one meta-episode each, all rollouts reported
+meta_tasks: 0  # meta-RL checkpoints: tasks per split (0 = all), all rollouts reported
+meta_repeats: 1  # meta-RL checkpoints: meta-episodes per task
+policy: mean  # mean | sample (draws at the checkpoint step's exploration σ)
 viz: false  # also write <run>/viz/: closest_pairs.png, saliency.png, latent_pca.png, viz.json
 viz_episodes: 2
 viz_pairs: 4

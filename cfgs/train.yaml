@@ -14,6 +14,7 @@ defaults:
 seed: 1
 device: auto
 precision: fp32
+eval_policy: mean  # mean | sample: evaluations draw from the policy at the step's σ
 compile: false  # torch.compile the actor and critic MLPs; not faster on CPU (README, Precision and speed)
 num_train_frames: null  # null = the task's schedule (easy 1.1M, medium 3.1M, hard 30.1M frames)
 eval_every_frames: 10000

@@ -9,7 +9,10 @@ every run there, at the largest evaluation frame all of them reached (srl.compar
 Trains belief=none, belief=gru and belief=gru imagine=ldm for each seed (one thread per run, `--workers` runs at
 a time), then scores the last-rollout return on the test goals at the final evaluation with srl.compare (IQM
 and mean with stratified-bootstrap 95% CIs, probability of improvement) and prints its Markdown table, then the
-same for success. The setting is deliberately small (gridworld/5 at 32x32 pixels, 3 rollouts of 20 steps, small
+same for success. Those evaluations act with the policy mean, which on this gridworld can get stuck where the
+policy it was trained from (σ 0.1 draws) does not, so last it evaluates each final checkpoint with
+`eval.py policy=sample` (`--sample-repeats` meta-episodes per task) and prints the same statistics of that
+last-rollout test return. The setting is deliberately small (gridworld/5 at 32x32 pixels, 3 rollouts of 20 steps, small
 networks) so the whole check fits about an hour on 2 cores; extra arguments are train.py overrides applied to
 every run. The reward is VariBAD's (task.reward_mode=varibad: −0.1 per step, 1 per step on the goal, no early
 end), so a return counts how soon the goal is found and returned to; a memoryless agent cannot stay on a goal
@@ -18,6 +21,7 @@ it cannot see, and its best is one fixed path.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -44,6 +48,37 @@ def train(run_dir: Path, overrides: list[str]) -> tuple[Path, int, float]:
     return run_dir, code, (time.time() - start) / 60
 
 
+def sampled_return(run_dir: Path, repeats: int) -> float:
+    """Last-rollout return on the test goals of the run's final checkpoint, drawing actions at its σ."""
+    subprocess.run([sys.executable, str(ROOT / "eval.py"), f"checkpoint={run_dir / 'checkpoint.pt'}", "device=cpu",
+                    "policy=sample", f"meta_repeats={repeats}"], cwd=ROOT, check=True, capture_output=True,
+                   env={**os.environ, "OMP_NUM_THREADS": "1"})
+    summary = json.loads((run_dir / "eval.json").read_text())
+    (run_dir / "eval_sample.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary["test"]["return"][-1]
+
+
+def sampled_table(scores: dict[str, list[float]], reps: int) -> str:
+    """Markdown: IQM and mean (95% stratified-bootstrap CIs) per method and P(X > Y) for each pair."""
+    import numpy as np
+
+    from srl.compare.stats import aggregate, probability_of_improvement
+
+    task = "test, last rollout, sampled"
+    final = {task: {m: np.array(v) for m, v in scores.items()}}
+    table, poi = aggregate(final, reps), probability_of_improvement(final, reps)
+    table, poi = table[table["task"] == task], poi[poi["task"] == task]  # not the (same) across-task rows
+    lines = ["| method | runs | IQM | mean |", "|---|---|---|---|"]
+    for method in scores:
+        rows = table[table["method"] == method].set_index("metric")
+        cell = lambda k: f"{rows.loc[k, 'value']:.2f} [{rows.loc[k, 'lo']:.2f}, {rows.loc[k, 'hi']:.2f}]"  # noqa: E731
+        lines.append(f"| {method} | {len(scores[method])} | {cell('iqm')} | {cell('mean')} |")
+    lines += ["", "| P(X > Y) | value |", "|---|---|"]
+    for _, r in poi.iterrows():
+        lines.append(f"| {r['x']} > {r['y']} | {r['value']:.2f} [{r['lo']:.2f}, {r['hi']:.2f}] |")
+    return "\n".join(lines)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
@@ -52,6 +87,7 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2, help="runs at a time (one thread each)")
     parser.add_argument("--out", type=Path, default=None, help="default: runs/meta_check/<time>")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
+    parser.add_argument("--sample-repeats", type=int, default=4, help="meta-episodes per task, sampled evaluation")
     parser.add_argument("overrides", nargs="*", help="extra train.py overrides for every run")
     args = parser.parse_args()
     out = (args.out or ROOT / "runs" / "meta_check" / time.strftime("%Y.%m.%d_%H%M%S")).resolve()
@@ -76,6 +112,14 @@ def main() -> int:
     print(compare([out], out / "compare", metric="return", normalize="raw", reps=args.reps, group_by=groups))
     print(compare([out], out / "compare_success", metric="success", normalize="success", reps=args.reps,
                   group_by=groups))
+    run_dirs = sorted(path.parent for path in out.glob("*_s*/checkpoint.pt"))  # every run, as compare() does
+    with ThreadPoolExecutor(args.workers) as pool:
+        returns = list(pool.map(lambda run_dir: sampled_return(run_dir, args.sample_repeats), run_dirs))
+    scores: dict[str, list[float]] = {}
+    for run_dir, value in zip(run_dirs, returns):
+        scores.setdefault(run_dir.name.rsplit("_s", 1)[0], []).append(value)
+    print(f"\n## Sampled evaluation (eval.py policy=sample, {args.sample_repeats} meta-episodes per task)\n")
+    print(sampled_table(scores, args.reps))
     return 0
 
 

@@ -127,8 +127,10 @@ class DrQV2Agent:
         return linear_schedule(self.task.stddev_init, self.task.stddev_final, self.task.stddev_duration, step)
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray, step: int, eval_mode: bool, context: Tensor | None = None) -> np.ndarray:
-        """Policy mean in eval mode; a sample (uniform during the first num_expl_steps) otherwise.
+    def act(self, obs: np.ndarray, step: int, eval_mode: bool, context: Tensor | None = None,
+            sample: bool = False) -> np.ndarray:
+        """Policy mean in eval mode (a draw at the step's σ with `sample`); a draw, uniform during the first
+        num_expl_steps, otherwise.
 
         `context` (1, C) is the belief's policy input (BeliefLearner.reset/observe) when the agent has one.
         """
@@ -137,7 +139,7 @@ class DrQV2Agent:
         obs_t = torch.as_tensor(obs, device=self.device).unsqueeze(0)
         with self.autocast():
             dist = self.actor(self.encoder(obs_t), self.stddev(step), context)
-        action = dist.mean if eval_mode else dist.sample(clip=None)
+        action = dist.mean if eval_mode and not sample else dist.sample(clip=None)
         return action[0].float().cpu().numpy()
 
     @torch.no_grad()

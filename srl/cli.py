@@ -163,7 +163,7 @@ def evaluate(cfg: DictConfig) -> dict:
         if train_cfg.is_meta:
             summary = evaluate_meta(env, agent, train_cfg, cfg, payload["step"], video)
         else:
-            summary = run_episodes(env, agent, cfg.episodes, payload["step"], video)
+            summary = run_episodes(env, agent, cfg.episodes, payload["step"], video, cfg.policy == "sample")
         if cfg.viz:
             from srl.visualize import visualize
 
@@ -175,7 +175,8 @@ def evaluate(cfg: DictConfig) -> dict:
         env.close()
     except (CheckpointError, ValueError, KeyError) as e:
         fail(str(e))
-    summary = {"checkpoint": str(path), "task": train_cfg.task.name, "frame": payload["frame"], **summary}
+    summary = {"checkpoint": str(path), "task": train_cfg.task.name, "frame": payload["frame"], "policy": cfg.policy,
+               **summary}
     text = json.dumps(summary, indent=2)
     print(text)
     tmp = path.parent / ".eval.json.tmp"
@@ -191,11 +192,12 @@ def evaluate_meta(env, agent, train_cfg, cfg, step: int, video: Path | None) -> 
     from srl.trainer import eval_tasks
 
     family = make_family(train_cfg.task.name, train_cfg.seed)
-    summary = {"rollouts": train_cfg.meta.rollouts}
+    summary = {"rollouts": train_cfg.meta.rollouts, "repeats": cfg.meta_repeats}
     for split in ("train", "test"):
         tasks = eval_tasks(family, split, cfg.meta_tasks)
         summary[split] = run_meta_episodes(env, agent, tasks, train_cfg.meta.rollouts, step,
-                                           video if split == "test" else None)
+                                           video if split == "test" else None, cfg.policy == "sample",
+                                           cfg.meta_repeats)
     # The last rollout is the headline (LDM, SDVT): what the agent does once it has explored.
     summary["episode_reward"] = summary["test"]["return"][-1]
     if "success" in summary["test"]:

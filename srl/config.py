@@ -195,6 +195,7 @@ class TrainConfig:
     seed: int = 1
     device: str = "auto"  # auto = cuda when available, else cpu
     precision: str = "fp32"  # fp32 | bf16 (autocast for convs and matmuls)
+    eval_policy: str = "mean"  # mean | sample: evaluations act with the policy mean or draw at the step's σ
     compile: bool = False  # torch.compile the actor's and critics' MLPs (the encoder's convs stay eager)
     num_train_frames: Optional[int] = None  # None = the task's schedule
     eval_every_frames: int = 10_000
@@ -213,6 +214,7 @@ class TrainConfig:
         _check(self.device == "auto" or self.device.split(":")[0] in ("cpu", "cuda"), "device", self.device,
                "auto, cpu or cuda[:N]")
         _check(self.precision in ("fp32", "bf16"), "precision", self.precision, "fp32 or bf16")
+        _check(self.eval_policy in ("mean", "sample"), "eval_policy", self.eval_policy, "mean or sample")
         # DrM's dormant-ratio forward hooks come and go every few updates: each would recompile the networks.
         _check(not self.compile or getattr(self.agent, "name", "") != "drm", "compile", self.compile,
                "false with agent=drm (its dormant-ratio hooks would recompile the networks)")
@@ -298,7 +300,9 @@ class EvalConfig:
     task: Optional[str] = None
     device: str = "auto"
     seed: int = 0
-    meta_tasks: int = 0  # meta-RL checkpoints: tasks per split, one meta-episode each (0 = every task)
+    meta_tasks: int = 0  # meta-RL checkpoints: tasks per split (0 = every task)
+    meta_repeats: int = 1  # meta-RL checkpoints: meta-episodes per task (more than 1 matters with policy=sample)
+    policy: str = "mean"  # mean | sample: act with the policy mean or draw at the checkpoint step's σ
     viz: bool = False  # also write <run>/viz/: closest latent pairs, saliency, latent PCA (srl/visualize.py)
     viz_episodes: int = 2  # policy-mean episodes whose states the visuals use
     viz_pairs: int = 4  # closest pairs shown
@@ -308,6 +312,8 @@ class EvalConfig:
     def __post_init__(self) -> None:
         _check(self.episodes > 0, "episodes", self.episodes, "a positive integer")
         _check(self.meta_tasks >= 0, "meta_tasks", self.meta_tasks, "zero or positive")
+        _check(self.meta_repeats > 0, "meta_repeats", self.meta_repeats, "a positive integer")
+        _check(self.policy in ("mean", "sample"), "policy", self.policy, "mean or sample")
         for key in ("viz_episodes", "viz_pairs", "viz_saliency"):
             _check(getattr(self, key) > 0, key, getattr(self, key), "a positive integer")
         _check(self.viz_min_gap is None or self.viz_min_gap > 0, "viz_min_gap", self.viz_min_gap,

@@ -1,6 +1,7 @@
-"""Evaluation episodes with the policy mean, optional video of the first episode."""
+"""Evaluation episodes with the policy mean (or draws from the policy), optional video of the first episode."""
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -17,8 +18,10 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 20, scale: int 
             writer.append_data(np.ascontiguousarray(frame.transpose(1, 2, 0).repeat(scale, 0).repeat(scale, 1)))
 
 
-def run_episodes(env, agent, num_episodes: int, step: int, video_path: Path | None = None) -> dict:
-    """Run `num_episodes` with the policy mean; returns mean/std/min/max return, mean length, success rate."""
+def run_episodes(env, agent, num_episodes: int, step: int, video_path: Path | None = None,
+                 sample: bool = False) -> dict:
+    """Run `num_episodes` with the policy mean (draws at the step's σ with `sample`); returns mean/std/min/max
+    return, mean length, success rate."""
     returns, lengths, successes = [], [], []
     has_success = False
     for episode in range(num_episodes):
@@ -26,7 +29,7 @@ def run_episodes(env, agent, num_episodes: int, step: int, video_path: Path | No
         frames = [obs[-3:]] if video_path is not None and episode == 0 else None
         total, length, success, done = 0.0, 0, False, False
         while not done:
-            obs, reward, terminated, truncated, info = env.step(agent.act(obs, step, eval_mode=True))
+            obs, reward, terminated, truncated, info = env.step(agent.act(obs, step, eval_mode=True, sample=sample))
             total += float(reward)
             length += 1
             done = terminated or truncated
@@ -48,49 +51,52 @@ def run_episodes(env, agent, num_episodes: int, step: int, video_path: Path | No
     return summary
 
 
-def run_meta_episodes(env, agent, tasks: list, rollouts: int, step: int, video_path: Path | None = None) -> dict:
-    """One meta-episode of `rollouts` rollouts per task with the policy mean; the belief resets per task.
+def run_meta_episodes(env, agent, tasks: list, rollouts: int, step: int, video_path: Path | None = None,
+                      sample: bool = False, repeats: int = 1) -> dict:
+    """`repeats` meta-episodes of `rollouts` rollouts per task with the policy mean (draws at the step's σ with
+    `sample`); the belief resets per meta-episode.
 
     Returns per rollout index k (lists of length N): the mean "return" (and "success" where the suite defines
-    it) over tasks; "length" the mean rollout length; "never_solved" the tasks no rollout succeeded on (a
-    positive return where there is no success flag); "tasks" the count. Video: the first task's meta-episode.
+    it) over tasks and repeats; "length" the mean rollout length; "never_solved" the tasks no rollout of any
+    repeat succeeded on (a positive return where there is no success flag); "tasks" the count. Video: the
+    first task's first meta-episode.
     """
     belief = agent.belief
-    returns = np.zeros((len(tasks), rollouts))
-    successes = np.zeros((len(tasks), rollouts), bool)
+    returns = np.zeros((len(tasks), repeats, rollouts))
+    successes = np.zeros((len(tasks), repeats, rollouts), bool)
     lengths, has_success = [], False
     frames = [] if video_path is not None else None
-    for i, task in enumerate(tasks):
+    for (i, task), j in itertools.product(enumerate(tasks), range(repeats)):
         env.unwrapped.set_task(task.params)
         state, context = belief.reset(agent.device) if belief is not None else (None, None)
         for k in range(rollouts):
             obs, info = env.reset()
             z = agent.latent(obs) if belief is not None else None
-            if frames is not None and i == 0:
+            if frames is not None and i == j == 0:
                 frames.append(obs[-3:])
             done, length = False, 0
             while not done:
-                action = agent.act(obs, step, eval_mode=True, context=context)
+                action = agent.act(obs, step, eval_mode=True, context=context, sample=sample)
                 obs, reward, terminated, truncated, info = env.step(action)
                 if belief is not None:
                     z_next = agent.latent(obs)
                     action_t = torch.as_tensor(action, device=agent.device).unsqueeze(0)
                     state, context = belief.observe(state, z, action_t, reward, z_next)
                     z = z_next
-                returns[i, k] += float(reward)
+                returns[i, j, k] += float(reward)
                 length += 1
                 done = terminated or truncated
                 if "success" in info:
                     has_success = True
-                    successes[i, k] |= bool(info["success"])
-                if frames is not None and i == 0:
+                    successes[i, j, k] |= bool(info["success"])
+                if frames is not None and i == j == 0:
                     frames.append(obs[-3:])
             lengths.append(length)
     if frames:
         write_video(video_path, frames)
-    solved = successes.any(1) if has_success else (returns > 0).any(1)
-    summary = {"tasks": len(tasks), "return": returns.mean(0).tolist(), "length": float(np.mean(lengths)),
+    solved = successes.any((1, 2)) if has_success else (returns > 0).any((1, 2))
+    summary = {"tasks": len(tasks), "return": returns.mean((0, 1)).tolist(), "length": float(np.mean(lengths)),
                "never_solved": int((~solved).sum())}
     if has_success:
-        summary["success"] = successes.mean(0).tolist()
+        summary["success"] = successes.mean((0, 1)).tolist()
     return summary

@@ -229,16 +229,17 @@ class Trainer:
     def evaluate(self) -> None:
         video = (self.run_dir / "videos" / f"eval_{self.frame}.mp4") if self.cfg.save_video else None
         self.last_eval_step = self.step
+        sample = self.cfg.eval_policy == "sample"
         if self.family is not None:
             # Meta-RL: one meta-episode per evaluation task of each split; num_eval_episodes caps nothing here.
             meta = self.cfg.meta
             summary = {split: run_meta_episodes(self.eval_env, self.agent,
                                                 eval_tasks(self.family, split, meta.eval_tasks), meta.rollouts,
-                                                self.step, video if split == "test" else None)
+                                                self.step, video if split == "test" else None, sample)
                        for split in ("train", "test")}
             summary = meta_eval_row(summary, meta.rollouts)
         else:
-            summary = run_episodes(self.eval_env, self.agent, self.cfg.num_eval_episodes, self.step, video)
+            summary = run_episodes(self.eval_env, self.agent, self.cfg.num_eval_episodes, self.step, video, sample)
         row = {"frame": self.frame, "step": self.step, "episode": self.episode,
                "episode_reward": summary["episode_reward"], "episode_length": summary["episode_length"],
                "total_time": self._total_time()}

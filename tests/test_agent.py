@@ -1,5 +1,6 @@
 import copy
 
+import numpy as np
 import pytest
 import torch
 
@@ -100,6 +101,21 @@ def test_exploration_is_uniform_then_policy():
     assert min(a.min() for a in random_actions) < -0.9 and max(a.max() for a in random_actions) > 0.9
     eval_a, eval_b = agent.act(obs, step=0, eval_mode=True), agent.act(obs, step=0, eval_mode=True)
     assert (eval_a == eval_b).all() and eval_a.dtype.name == "float32"
+
+
+def test_sampled_evaluation_draws_from_the_policy_at_the_steps_sigma():
+    agent = tiny_agent()
+    agent.cfg.num_expl_steps = 10  # eval_policy=sample never acts uniformly, even at step 0
+    agent.task.stddev_init = agent.task.stddev_final = 0.2
+    obs = torch.randint(0, 256, (9, 16, 16), dtype=torch.uint8).numpy()
+    mean = agent.act(obs, step=0, eval_mode=True)
+    draws = np.stack([agent.act(obs, step=0, eval_mode=True, sample=True) for _ in range(400)])
+    assert (np.abs(draws - mean) > 1e-4).any(1).all()  # every draw is off the mean
+    # Noise N(0, 0.2²) on the mean, clipped to [-1, 1]: the spread is σ where the mean is away from the bounds.
+    inner = np.abs(mean) < 0.4
+    assert inner.any()
+    np.testing.assert_allclose(draws.std(0)[inner], 0.2, rtol=0.15)
+    np.testing.assert_allclose(draws.mean(0)[inner], mean[inner], atol=0.05)
 
 
 def test_state_dict_round_trip():

@@ -53,10 +53,11 @@ def test_train_writes_logs_checkpoint_video_and_replay(trained_run):
 
 
 def test_eval_prints_and_writes_summary(trained_run):
-    result = run("eval.py", f"checkpoint={trained_run / 'checkpoint.pt'}", "episodes=3", "video=true")
+    result = run("eval.py", f"checkpoint={trained_run / 'checkpoint.pt'}", "episodes=3", "video=true",
+                 "policy=sample")
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads(result.stdout[result.stdout.index("{"):])
-    assert summary["episodes"] == 3 and summary["task"] == "gridworld/5"
+    assert summary["episodes"] == 3 and summary["task"] == "gridworld/5" and summary["policy"] == "sample"
     assert {"episode_reward", "episode_reward_std", "episode_reward_min", "episode_reward_max",
             "episode_length", "success_rate"} <= set(summary)
     assert json.loads((trained_run / "eval.json").read_text()) == summary

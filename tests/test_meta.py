@@ -209,6 +209,35 @@ TINY = ["task=gridworld/5", "task.image_size=16", "meta.rollouts=2", "aux=none",
         "meta.eval_tasks=2", "save_video=false", "device=cpu", "belief.hidden_dim=16", "belief.decoder_hidden=16"]
 
 
+class RightMover:
+    """An agent without a belief that always moves right and records each act()'s `sample` flag."""
+
+    belief, device = None, "cpu"
+
+    def __init__(self) -> None:
+        self.flags: list[bool] = []
+
+    def act(self, obs, step, eval_mode, context=None, sample=False):
+        self.flags.append(sample)
+        return np.array([1.0, 0.0], np.float32)
+
+
+def test_meta_evaluation_repeats_meta_episodes_and_forwards_the_policy_mode():
+    from types import SimpleNamespace
+
+    from srl.envs.gridworld import GridWorld
+    from srl.evaluate import run_meta_episodes
+
+    env = GridWorld(3, episode_steps=4, image_size=16, step_penalty=0.1, terminate_on_goal=False)
+    tasks = [SimpleNamespace(params={"goal": (0, 2)}), SimpleNamespace(params={"goal": (1, 1)})]
+    agent = RightMover()
+    summary = run_meta_episodes(env, agent, tasks, rollouts=2, step=0, sample=True, repeats=3)
+    assert agent.flags == [True] * (2 * 3 * 2 * 4)  # tasks × repeats × rollouts × steps
+    # (0, 2): -0.1, then three steps on the goal (the wall keeps it there); (1, 1) is never reached: 4 × -0.1.
+    np.testing.assert_allclose(summary["return"], [(2.9 - 0.4) / 2] * 2)
+    assert summary["tasks"] == 2 and summary["never_solved"] == 1 and summary["success"] == [0.5, 0.5]
+
+
 @pytest.mark.parametrize("heads", [["belief=gru"], ["belief=gru", "belief.decoder=false"], ["belief=set"],
                                    ["belief=gmm", "belief.n_subtasks=4"], ["belief=gru", "imagine=ldm"],
                                    ["belief=gmm", "belief.n_subtasks=4", "imagine=sdvt"],
@@ -273,3 +302,15 @@ def test_bad_meta_configs_fail_at_start_and_write_nothing(tmp_path, args, messag
     result = run(str(ROOT / "train.py"), *args, f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path)
     assert result.returncode == 2 and message in result.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_evaluation_policy_options_are_checked():
+    from srl.config import AgentConfig, EvalConfig, TaskConfig, TrainConfig
+
+    with pytest.raises(ValueError, match="policy='best' is invalid: it must be mean or sample"):
+        EvalConfig(checkpoint="run/checkpoint.pt", policy="best")
+    with pytest.raises(ValueError, match="meta_repeats=0 is invalid"):
+        EvalConfig(checkpoint="run/checkpoint.pt", meta_repeats=0)
+    with pytest.raises(ValueError, match="eval_policy='greedy' is invalid: it must be mean or sample"):
+        TrainConfig(agent=AgentConfig(), aux={"name": "none"}, task=TaskConfig(name="gridworld/5"),
+                    belief={"name": "none"}, imagine={"name": "none"}, eval_policy="greedy")
