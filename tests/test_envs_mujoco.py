@@ -69,6 +69,21 @@ def test_dmc_fast_render_differs_but_keeps_shape():
     fast.close()
 
 
+def test_dmc_standard_frames_equal_dm_controls_own_render():
+    # The env renders into a buffer of the image's size; dm_control's physics.render uses the model's 640x480.
+    from dm_control import suite
+
+    env = make_env(task("dmc/walker_walk", episode_frames=4, frame_stack=1), RenderConfig(), seed=0)
+    env.reset(seed=0)
+    obs = env.step(np.full(env.action_space.shape, 0.5, np.float32))[0]
+    physics = suite.load("walker", "walk").physics
+    assert physics.model.vis.global_.offwidth == 640
+    physics.set_state(env.unwrapped._env.physics.get_state())
+    physics.forward()
+    np.testing.assert_array_equal(obs.transpose(1, 2, 0), physics.render(84, 84, camera_id=0))
+    env.close()
+
+
 def test_metaworld_episode_orientation_and_sparse_reward():
     env = make_env(task("metaworld/pick-place", episode_frames=12), RenderConfig(), seed=0)
     frames, rewards, infos, actions = check_episode(env, 6, 3)
