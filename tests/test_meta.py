@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from srl.belief import BeliefConfig, ImagineConfig, make_learner
+from srl.belief import ImagineConfig, make_learner
 from srl.belief.imagine import Imaginer
 from srl.belief.learner import BeliefLearner
 from srl.replay import ReplayBuffer
