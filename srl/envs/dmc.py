@@ -37,7 +37,7 @@ class DMCEnv(PixelEnv):
         if render.fast:
             make_fast(physics.model.ptr)
         # The off-screen buffer sized to the image, not the model's 640x480 (4x multisampled): the same pixels,
-        # 1.11-1.16x the frames/s on software GL. Set before the context is made, which allocates it.
+        # 1.06x the frames/s on software GL (1.11-1.16x when the CPU is shared). Set before the context is made.
         physics.model.vis.global_.offwidth = physics.model.vis.global_.offheight = task.image_size
         # mujoco.Renderer keeps one scene and context; physics.render() would rebuild a scene per call.
         self._renderer = mujoco.Renderer(physics.model.ptr, task.image_size, task.image_size)
