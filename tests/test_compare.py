@@ -191,3 +191,12 @@ def test_cli_reports_missing_runs(tmp_path):
                           text=True, timeout=120)
     assert proc.returncode != 0
     assert "no runs found" in proc.stderr and "config.yaml" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_probability_of_improvement_counts_rounding_noise_as_a_tie():
+    from srl.compare.stats import probability_of_improvement
+
+    # -1.6857142857142855 and -1.6857142857142857: one mean of seven returns, summed in two orders.
+    x, y = np.array([-1.45, -1.6857142857142855]), np.array([-1.6857142857142857, -1.84])
+    row = probability_of_improvement({"t": {"a": x, "b": y}}, reps=REPS).query("task == 't' and x == 'a'").iloc[0]
+    assert row.value == pytest.approx((3 + 0.5) / 4)  # three of the four pairs won, one tied

@@ -99,7 +99,8 @@ def probability_of_improvement(final: dict[str, dict[str, np.ndarray]], reps: in
         if not tasks:
             continue
         across = [i for i, t in enumerate(tasks) if t in shared]
-        arrays = [_column(final[t][x]) for t in tasks] + [_column(final[t][y]) for t in tasks]
+        # Rounded: two means of the same values summed in another order differ by ~1e-16 and must count as a tie.
+        arrays = [_column(np.round(final[t][m], 9)) for m in (x, y) for t in tasks]
         point, ci = _bootstrap({f"{x},{y}": arrays}, functools.partial(_improvements, across=across), reps, seed)
         labels = tasks + ([ALL_TASKS] if across else [])
         for k, task in enumerate(labels):
