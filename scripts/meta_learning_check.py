@@ -6,7 +6,8 @@ imagine=ldm help on that out-of-distribution split?
 Runs already in --out are kept (re-running into a run directory resumes or skips it), and the comparison covers
 every run there, at the largest evaluation frame all of them reached (srl.compare's rule).
 
-Trains belief=none, belief=gru and belief=gru imagine=ldm for each seed (one thread per run, `--workers` runs at a
+Trains belief=none, belief=gru and belief=gru imagine=ldm (half of the collection meta-episodes act in imaginary
+tasks, nothing relabelled) for each seed (one thread per run, `--workers` runs at a
 time), then scores the last-rollout return on the test goals at the final evaluation with srl.compare (IQM and mean
 with stratified-bootstrap 95% CIs, probability of improvement) and prints its Markdown table, then the same for
 success. Those evaluations act with the policy mean, which on this gridworld can get stuck where the policy it was
@@ -31,7 +32,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # srl.compare, also when srl is not installed
-METHODS = {"none": ["belief=none"], "gru": ["belief=gru"], "gru+ldm": ["belief=gru", "imagine=ldm"]}
+# LDM as its paper runs it: imaginary data only from meta-episodes collected in imaginary tasks (half of them).
+METHODS = {"none": ["belief=none"], "gru": ["belief=gru"],
+           "gru+ldm": ["belief=gru", "imagine=ldm", "imagine.fraction=0", "imagine.collect=0.5"]}
 COMMON = ["task=gridworld/5", "task.image_size=32", "task.reward_mode=varibad", "meta.rollouts=3", "aux=none",
           "agent.batch_size=64", "agent.hidden_dim=256", "agent.lr=3e-4", "agent.num_seed_frames=1000",
           "agent.num_expl_steps=500", "task.stddev_duration=6000", "meta.batch=8", "eval_every_frames=2000",

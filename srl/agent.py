@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from srl.belief import make_learner
+from srl.belief.imagine import ImaginaryTask
 from srl.config import AgentConfig, DynamicsConfig, TaskConfig
 from srl.dynamics import LatentDynamics
 from srl.losses import make_aux
@@ -239,6 +240,10 @@ class DrQV2Agent:
     def after_update(self, h: Tensor, action: Tensor, step: int, metrics: dict[str, float] | None,
                      context: Tensor | None = None) -> None:
         """Hook for agent variants (DrM: value network, dormant ratio, perturbation); adds to `metrics` if given."""
+
+    def imaginary_task(self, batch: dict[str, Tensor]) -> ImaginaryTask | None:
+        """A task for an imaginary collection meta-episode, its sources from `batch` (sample_meta, window 0)."""
+        return self.belief.imaginary_task(batch, self._encode)
 
     @torch.no_grad()
     def _encode(self, obs: Tensor) -> Tensor:

@@ -2,7 +2,9 @@
 matmul peak, env and end-to-end frames/s, replay bytes per transition, peak RSS; or fp32 vs bf16 training returns.
 
 Each (aux, precision, batch) is timed in a fresh interpreter, so its peak RSS is its own and no configuration
-inherits another's heap. Timings on a shared machine drift: compare rows of one run, not across runs.
+inherits another's heap. Timings on a shared machine drift: compare rows of one run, not across runs. The cost of
+each loss relative to aux=none ("vs none") comes from one more interpreter per precision that alternates updates
+of every aux agent, so each ratio pairs updates run seconds apart, not minutes.
 """
 from __future__ import annotations
 
@@ -95,20 +97,42 @@ def time_updates(aux: str, precision: str, batch_size: int, updates: int, warmup
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+def time_interleaved(auxes: list[str], precision: str, batch_size: int, updates: int, warmup: int) -> dict:
+    """Per aux: the median over rounds of its update time / aux=none's in the same round (one agent each)."""
+    agents = {}
+    for aux in auxes:
+        torch.manual_seed(0)
+        agent = DrQV2Agent(OBS_SHAPE, ACTION_DIM, AgentConfig(batch_size=batch_size), REGISTRY[aux][0](),
+                           TaskConfig(name="dmc/bench"), DynamicsConfig(), torch.device("cpu"), precision)
+        agents[aux] = agent, synthetic_batch(agent, batch_size)
+        for _ in range(warmup):
+            agent.update(agents[aux][1], step=10**6)
+    ratios: dict[str, list[float]] = {aux: [] for aux in auxes}
+    for _ in range(updates):
+        seconds = {}
+        for aux, (agent, batch) in agents.items():
+            start = time.perf_counter()
+            agent.update(batch, step=10**6)
+            seconds[aux] = time.perf_counter() - start
+        for aux in auxes:
+            ratios[aux].append(seconds[aux] / seconds["none"])
+    return {aux: statistics.median(r) for aux, r in ratios.items()}
+
+
 _CHILD = """
 import json, sys
+from srl import bench
 from srl.agent import keep_freed_memory
-from srl.bench import time_updates
 keep_freed_memory()
-print(json.dumps(time_updates(**json.loads(sys.argv[1]))))
+print(json.dumps(getattr(bench, sys.argv[1])(**json.loads(sys.argv[2]))))
 """
 
 
-def time_updates_isolated(**kwargs) -> dict:
-    """time_updates(**kwargs) in a fresh interpreter (as training runs it: glibc keeping freed memory)."""
+def isolated(function: str, **kwargs) -> dict:
+    """srl.bench.<function>(**kwargs) in a fresh interpreter (as training runs: glibc keeping freed memory)."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
-    out = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(kwargs)], check=True, capture_output=True,
-                         text=True, env=env)
+    out = subprocess.run([sys.executable, "-c", _CHILD, function, json.dumps(kwargs)], check=True,
+                         capture_output=True, text=True, env=env)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -204,21 +228,24 @@ def main() -> None:
     peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
     print(f"matmul peak (2048², this run): fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
     compiles = {"off": [False], "on": [True], "both": [False, True]}[args.compile]
-    rows = [time_updates_isolated(aux=aux, precision=precision, batch_size=args.batch, updates=args.updates,
-                                  warmup=args.warmup, compiled=compiled)
-            for precision in args.precision.split(",") for aux in args.aux.split(",") for compiled in compiles]
-    # "vs none" compares with aux=none at the same precision, eager; "vs eager" with the same row uncompiled.
-    base = {r["precision"]: r["median_s"] for r in rows if r["aux"] == "none" and not r["compiled"]}
+    precisions, auxes = args.precision.split(","), args.aux.split(",")
+    rows = [isolated("time_updates", aux=aux, precision=precision, batch_size=args.batch, updates=args.updates,
+                     warmup=args.warmup, compiled=compiled)
+            for precision in precisions for aux in auxes for compiled in compiles]
+    # "vs none": eager, interleaved with aux=none at the same precision; "vs eager": the same row uncompiled.
+    overhead = {precision: isolated("time_interleaved", auxes=["none", *(a for a in auxes if a != "none")],
+                                    precision=precision, batch_size=args.batch, updates=args.updates,
+                                    warmup=args.warmup) for precision in precisions}
     eager = {(r["aux"], r["precision"]): r["median_s"] for r in rows if not r["compiled"]}
     print("\n| aux | precision | batch | compile | update s (median) | IQR s | vs none | vs eager | warm-up s "
           "| GFLOP/update | GFLOP/s | % of matmul peak | peak RSS MiB |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     nan = float("nan")
     for r in rows:
-        ratio = r["median_s"] / base.get(r["precision"], nan)
+        ratio = "–" if r["compiled"] else f"{overhead[r['precision']][r['aux']]:.2f}x"  # compiled: see vs eager
         vs_eager = r["median_s"] / eager.get((r["aux"], r["precision"]), nan)
         print(f"| {r['aux']} | {r['precision']} | {r['batch']} | {'on' if r['compiled'] else 'off'} | "
-              f"{r['median_s']:.3f} | {r['iqr_s']:.3f} | {ratio:.2f}x | {vs_eager:.2f}x | {r['warmup_s']:.1f} | "
+              f"{r['median_s']:.3f} | {r['iqr_s']:.3f} | {ratio} | {vs_eager:.2f}x | {r['warmup_s']:.1f} | "
               f"{r['gflop']:.1f} | {r['gflops']:.0f} | {100 * r['gflops'] / peaks[r['precision']]:.0f}% | "
               f"{r['peak_rss_mib']:.0f} |")
     print(f"\nreplay bytes per transition (84x84 RGB, 500-step episodes): {bytes_per_transition():,.0f}")

@@ -131,6 +131,8 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
 
 def evaluate(cfg: DictConfig) -> dict:
     """Run episodes from a checkpoint; print a JSON summary and write it as eval.json beside the checkpoint."""
+    import torch
+
     from srl.checkpoint import CheckpointError, load_checkpoint
     from srl.config import config_from_yaml
     from srl.envs.rendering import setup_gl
@@ -155,6 +157,7 @@ def evaluate(cfg: DictConfig) -> dict:
         from srl.trainer import check_compatible, load_agent_state, make_agent
 
         env = make_env(train_cfg.task, train_cfg.render, cfg.seed)
+        torch.manual_seed(cfg.seed)  # the policy's draws (policy=sample) repeat as the env's do
         obs_shape, action_dim = env.observation_space.shape, env.action_space.shape[0]
         check_compatible(payload, obs_shape, action_dim, path)
         agent = make_agent(train_cfg, obs_shape, action_dim)

@@ -299,7 +299,7 @@ class EvalConfig:
     video: bool = False
     task: Optional[str] = None
     device: str = "auto"
-    seed: int = 0
+    seed: int = 0  # the env and the policy's draws
     meta_tasks: int = 0  # meta-RL checkpoints: tasks per split (0 = every task)
     meta_repeats: int = 1  # meta-RL checkpoints: meta-episodes per task (more than 1 matters with policy=sample)
     policy: str = "mean"  # mean | sample: act with the policy mean or draw at the checkpoint step's σ

@@ -13,6 +13,7 @@ from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from srl.agent import DrQV2Agent, NonFiniteError, keep_freed_memory, resolve_device
+from srl.belief.imagine import IMAGINARY_TASK, ImaginaryTask
 from srl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from srl.config import TrainConfig
 from srl.drm import DrMAgent
@@ -143,6 +144,7 @@ class Trainer:
         self.rollout = 0  # index of the current rollout in it
         self.meta_step = 0  # transitions so far in it
         self.meta_task: Task | None = None
+        self.imaginary: ImaginaryTask | None = None  # the meta-episode's imaginary task (imagine.collect), if any
         self.belief_state = self.context = self.z = None
         self.step = self.episode = 0
         self.elapsed = 0.0  # training seconds before this process (resumed runs)
@@ -303,7 +305,7 @@ class Trainer:
                     ep_reward, ep_length, ep_success, ep_start = 0.0, 0, False, time.time()
                     continue
                 self.env_faults_in_a_row = 0
-                self._store_transition(action, reward, 0.0 if terminated else 1.0, obs)
+                reward = self._store_transition(action, reward, 0.0 if terminated else 1.0, obs)
                 self.step += 1
                 bar.update(repeat)
                 ep_reward += float(reward)
@@ -320,7 +322,8 @@ class Trainer:
                 if "success" in info:
                     row["success"] = float(ep_success)
                 if self.family is not None:
-                    row.update(meta_episode=self.meta_episode, rollout=self.rollout, task_id=self.meta_task.id)
+                    row.update(meta_episode=self.meta_episode, rollout=self.rollout, task_id=self.meta_task.id,
+                               imaginary=float(self.imaginary is not None))
                     self.rollout = (self.rollout + 1) % cfg.meta.rollouts
                     self.meta_episode += int(self.rollout == 0)
                 self.logger.log("train", row)
@@ -391,26 +394,48 @@ class Trainer:
             self.env.unwrapped.set_task(self.meta_task.params)
             if belief is not None:
                 self.belief_state, self.context = belief.reset(self.agent.device)
+            self.imaginary = self._imaginary_task()
         obs, _ = self.env.reset(seed=seed)
         self.replay.add_first(obs[-3:])
         if belief is not None:
             self.z = self.agent.latent(obs)
         return obs
 
-    def _store_transition(self, action: np.ndarray, reward: float, discount: float, obs: np.ndarray) -> None:
-        """Into the replay (with the meta-episode fields) and, for a belief agent, into the running belief."""
+    def _imaginary_task(self) -> ImaginaryTask | None:
+        """With probability imagine.collect, once updates run, an imaginary task for the new meta-episode (LDM's
+        mixture workers): the env keeps the drawn training task's dynamics, the decoder pays the rewards."""
+        belief, cfg = self.agent.belief, self.cfg
+        if belief is None or belief.imaginer is None or cfg.imagine.collect == 0 or self.replay.num_episodes == 0 \
+                or self.step < cfg.agent.num_seed_frames // cfg.task.action_repeat:
+            return None
+        rng = np.random.default_rng([cfg.seed, self.meta_episode, 1])
+        if rng.random() >= cfg.imagine.collect:
+            return None
+        n = belief.imaginer.n_sources
+        sources = self.replay.sample_meta(2 * n, 1, rng) if n else {}  # whole meta-episodes; n distinct tasks of them
+        return self.agent.imaginary_task({k: torch.as_tensor(v, device=self.agent.device) for k, v in sources.items()})
+
+    def _store_transition(self, action: np.ndarray, reward: float, discount: float, obs: np.ndarray) -> float:
+        """Into the replay (with the meta-episode fields) and, for a belief agent, into the running belief.
+
+        Returns the reward stored: in an imaginary meta-episode, the imaginary task's instead of the env's.
+        """
         if self.family is None:
             self.replay.add(action, reward, discount, obs[-3:])
-            return
-        self.replay.add(action, reward, discount, obs[-3:], task_id=self.meta_task.id, meta_id=self.meta_episode,
-                        rollout=self.rollout, meta_step=self.meta_step)
-        self.meta_step += 1
+            return reward
         belief = self.agent.belief
         if belief is not None:
             z_next = self.agent.latent(obs)
             action_t = torch.as_tensor(action, device=self.agent.device).unsqueeze(0)
+            if self.imaginary is not None:
+                reward = self.imaginary.reward(self.z, action_t, z_next)
             self.belief_state, self.context = belief.observe(self.belief_state, self.z, action_t, reward, z_next)
             self.z = z_next
+        task_id = IMAGINARY_TASK if self.imaginary is not None else self.meta_task.id
+        self.replay.add(action, reward, discount, obs[-3:], task_id=task_id, meta_id=self.meta_episode,
+                        rollout=self.rollout, meta_step=self.meta_step)
+        self.meta_step += 1
+        return reward
 
     def _sampler(self):
         """What the loader thread draws: plain transitions, or meta-episodes and transitions in them (beliefs)."""

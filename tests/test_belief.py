@@ -276,6 +276,39 @@ def test_ldm_rewards_decode_the_mixture_of_source_beliefs():
                                                               sources.z_next))), torch.ones(B, 1, L))
 
 
+def test_ldm_collection_task_pays_the_relabelling_rewards_step_by_step():
+    """Online (one transition at a time, as the trainer collects) and relabelled rewards of one mixture agree."""
+    head = heads(p_drop=0.0)["gru"]
+    imaginer = make_imaginer(LDMConfig(n_mix=3, beta=2.0), head)
+    n, L = 3, 6
+    flat, seq, mask = transitions(n, L), transitions(1, L), torch.ones(1, L)
+    sources = Transitions(*(x.unsqueeze(0) for x in (flat.z, flat.action, flat.reward, flat.z_next)))
+    torch.manual_seed(3)
+    relabelled = imaginer(seq, mask, sources, torch.ones(1, n, L))[0, :, 0]  # (L,)
+    torch.manual_seed(3)
+    task = imaginer.task(sources, torch.ones(1, n, L))
+    online = [task.reward(seq.z[:, t], seq.action[:, t], seq.z_next[:, t]) for t in range(L)]
+    torch.testing.assert_close(torch.tensor(online), relabelled)
+    # Past the sources' length the mixture holds its last belief.
+    extra = task.reward(seq.z[:, 0], seq.action[:, 0], seq.z_next[:, 0])
+    expected = head.decoder(task.beliefs[L:], seq.z[:, 0], seq.action[:, 0], seq.z_next[:, 0]).detach()
+    assert extra == pytest.approx(expected.item())
+
+
+def test_sdvt_collection_task_is_the_relabelling_recursion_step_by_step():
+    head = heads()["gmm"]  # dropout on: both paths draw the same masks in the same order
+    imaginer = make_imaginer(ImagineConfig(name="sdvt"), head)
+    head.y_mean.copy_(torch.tensor([0.4, 0.3, 0.2, 0.1]))
+    seq, mask = transitions(1, 5), torch.ones(1, 5)
+    torch.manual_seed(4)
+    relabelled = imaginer(seq, mask)[0, :, 0]
+    torch.manual_seed(4)
+    task = imaginer.task()
+    online = [task.reward(seq.z[:, t], seq.action[:, t], seq.z_next[:, t]) for t in range(5)]
+    torch.testing.assert_close(torch.tensor(online), relabelled)
+    assert len(set(online)) == 5  # the recursion moves: each step's belief differs
+
+
 def test_sdvt_compositions_and_rewards():
     torch.manual_seed(9)
     y = sdvt_compositions(torch.tensor([0.5, 0.3, 0.2, 0.0]), 5000)

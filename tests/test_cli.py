@@ -62,6 +62,9 @@ def test_eval_prints_and_writes_summary(trained_run):
             "episode_length", "success_rate"} <= set(summary)
     assert json.loads((trained_run / "eval.json").read_text()) == summary
     assert (trained_run / "videos" / "eval_checkpoint.mp4").is_file()
+    # `seed` fixes the policy's draws as well as the env: the same command gives the same scores.
+    again = run("eval.py", f"checkpoint={trained_run / 'checkpoint.pt'}", "episodes=3", "policy=sample")
+    assert json.loads(again.stdout[again.stdout.index("{"):]) == summary
 
 
 def test_eval_refuses_checkpoint_of_another_shape(trained_run):

@@ -189,6 +189,55 @@ def test_imaginary_rows_get_relabelled_rewards_and_never_train_the_head():
     assert not ctx.reward.requires_grad and not ctx.context.requires_grad
 
 
+def test_meta_episodes_collected_in_imaginary_tasks_train_the_policy_but_not_the_head():
+    from srl.belief.imagine import IMAGINARY_TASK
+
+    learner = tiny_learner("gru")
+    learner.imaginer = ConstantImaginer(ImagineConfig(name="const", fraction=1.0), learner.head)
+    replay = meta_replay(nstep=3)
+    fill(replay, [(0, 0, [3, 4]), (IMAGINARY_TASK, 1, [5, 2]), (2, 2, [4, 4]), (IMAGINARY_TASK, 3, [6])])
+    batch = torch_batch(replay, num_meta=4, batch=64)
+    imaginary_meta = batch["meta_task"] == IMAGINARY_TASK
+    assert 0 < imaginary_meta.sum() < 4
+    torch.manual_seed(1)
+    ctx = learner.policy_context(batch, encode_stub)
+    # Relabelling takes real meta-episodes only: imaginary ones keep their stored (imaginary) rewards.
+    collected = imaginary_meta[batch["meta_row"]]
+    torch.testing.assert_close(ctx.reward[collected], batch["reward"][collected])
+    torch.testing.assert_close(ctx.reward[~collected, 0], batch["nstep_weight"][~collected].sum(1))
+    assert ctx.metrics["imaginary_collected"] == pytest.approx(imaginary_meta.float().mean().item())
+    # The ELBO never sees them: other rewards in the imaginary meta-episodes leave the head's loss as it was.
+    changed = dict(batch, meta_reward=torch.where(imaginary_meta.unsqueeze(1), batch["meta_reward"] + 5.0,
+                                                  batch["meta_reward"]))
+    torch.manual_seed(1)
+    assert learner.policy_context(changed, encode_stub).loss.item() == pytest.approx(ctx.loss.item(), rel=1e-6)
+    torch.manual_seed(1)
+    real = batch["meta_task"] != IMAGINARY_TASK
+    changed_real = dict(batch, meta_reward=torch.where(real.unsqueeze(1), batch["meta_reward"] + 5.0,
+                                                       batch["meta_reward"]))
+    assert learner.policy_context(changed_real, encode_stub).loss.item() != pytest.approx(ctx.loss.item(), rel=1e-3)
+    # imagine.fraction=0: imaginary data only from collection, no relabelling.
+    collect_only = tiny_learner("gru")
+    collect_only.imaginer = ConstantImaginer(ImagineConfig(name="const", fraction=0.0, collect=0.5),
+                                             collect_only.head)
+    plain = collect_only.policy_context(batch, encode_stub)
+    torch.testing.assert_close(plain.reward, batch["reward"])
+    assert plain.metrics["imaginary_rows"] == 0
+    # A batch of imaginary meta-episodes only: no gradient for the head, the same metric keys.
+    only = dict(batch, meta_task=torch.full_like(batch["meta_task"], IMAGINARY_TASK))
+    ctx_only = learner.policy_context(only, encode_stub)
+    assert ctx_only.loss.item() == 0.0 and set(ctx_only.metrics) == set(ctx.metrics)
+
+
+def test_imaginary_sources_skip_imaginary_meta_episodes():
+    from srl.belief.learner import distinct_tasks
+
+    task = torch.tensor([-1, 4, -1, 5])
+    for _ in range(20):
+        assert sorted(task[distinct_tasks(task, 2)].tolist()) == [4, 5]
+    assert distinct_tasks(torch.tensor([-1, -1, 4]), 2) is None
+
+
 def test_ldm_sources_are_distinct_training_tasks():
     from srl.belief.learner import distinct_tasks
 
@@ -291,11 +340,38 @@ def test_meta_run_logs_rollouts_and_resumes_with_fresh_meta_episode_ids(tmp_path
     assert len({ids[i] for i in starts}) == len(starts)  # no id given to two meta-episodes
 
 
+def test_collection_in_imaginary_tasks_logs_flags_and_stores_decoder_rewards(tmp_path):
+    from srl.belief.imagine import IMAGINARY_TASK
+
+    run_dir = tmp_path / "run"
+    tiny = [a for a in TINY if not a.startswith("num_train_frames=")]
+    result = run(str(ROOT / "train.py"), *tiny, "num_train_frames=400", "belief=gru", "imagine=ldm",
+                 "imagine.collect=0.6", f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    rows = (run_dir / "train.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    cells = [dict(zip(header, r.split(","))) for r in rows[1:]]
+    flags = [float(c["imaginary"]) for c in cells]
+    assert 1.0 in flags and 0.0 in flags
+    assert all(f == 0.0 for c, f in zip(cells, flags) if int(c["step"]) <= 40)  # none before updates start
+    replay = ReplayBuffer(100_000, (3, 16, 16), 2, 1, 3, 0.95, save_dir=run_dir / "replay", meta=True)
+    replay.load()
+    task = np.array([int(replay._fields["task_id"][s]) for _, s, _ in replay._episodes])
+    rewards = [replay._fields["reward"][s:s + n] for _, s, n in replay._episodes]
+    assert (task == IMAGINARY_TASK).sum() == sum(flags)  # one replay episode per rollout row
+    imagined = np.concatenate([r for r, t in zip(rewards, task) if t == IMAGINARY_TASK])
+    real = np.concatenate([r for r, t in zip(rewards, task) if t != IMAGINARY_TASK])
+    assert set(np.unique(real)) <= {0.0, 1.0}  # the env's sparse goal reward
+    assert not set(np.unique(imagined)) <= {0.0, 1.0}  # the decoder's
+
+
 @pytest.mark.parametrize("args, message", [
     (["belief=gru"], "meta.rollouts"),
     (["meta.rollouts=2", "task=dmc/walker_walk"], "unknown task family"),
     (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "imagine=sdvt"], "needs belief=gmm"),
     (["meta.rollouts=2", "task=gridworld/5", "belief=set", "imagine=ldm"], "belief.decoder=true"),
+    (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "imagine=ldm", "imagine.collect=1"], "imagine.collect"),
+    (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "imagine=ldm", "imagine.fraction=0"], "no imaginary data"),
     (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "meta.window=4", "meta.burn_in=2"], "meta.window"),
 ])
 def test_bad_meta_configs_fail_at_start_and_write_nothing(tmp_path, args, message):

@@ -4,6 +4,7 @@ defaults:
   - _self_
 
 name: ldm
-fraction: 0.5   # share of each policy batch relabeled
+fraction: 0.5   # share of each batch's real meta-episodes relabeled (0: none)
+collect: 0.0    # share of collection meta-episodes acting in an imaginary task (LDM's mixture workers)
 n_mix: 2
 beta: 1.0       # 1 = convex mixtures; > 1 extrapolates

@@ -4,4 +4,5 @@ defaults:
   - _self_
 
 name: sdvt
-fraction: 0.5   # share of each policy batch relabeled
+fraction: 0.5   # share of each batch's real meta-episodes relabeled (0: none)
+collect: 0.0    # share of collection meta-episodes acting in an imaginary task

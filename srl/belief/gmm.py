@@ -98,8 +98,12 @@ class GMMBelief(RecurrentBelief):
         h = self.rnn.init(mask.shape[0], mask.device)
         rewards = []
         for t in range(mask.shape[1]):
-            belief = rsample(*self._z(h, y))
-            reward = self.decoder(belief, seq.z[:, t], seq.action[:, t], seq.z_next[:, t]) * mask[:, t:t + 1]
+            h, reward = self.imaginary_step(h, y, seq.z[:, t], seq.action[:, t], seq.z_next[:, t], mask[:, t])
             rewards.append(reward)
-            h = self.rnn.step(h, seq.action[:, t], reward, seq.z_next[:, t], mask[:, t])
         return torch.stack(rewards, 1)
+
+    def imaginary_step(self, h: Tensor, y: Tensor, z: Tensor, action: Tensor, z_next: Tensor,
+                       mask: Tensor) -> tuple[Tensor, Tensor]:
+        """One transition of imaginary_rewards (rows (B, ·), mask (B,)): (h̃ after it, r̃ (B, 1))."""
+        reward = self.decoder(rsample(*self._z(h, y)), z, action, z_next) * mask.unsqueeze(-1)
+        return self.rnn.step(h, action, reward, z_next, mask), reward

@@ -4,7 +4,8 @@ imaginary relabelling, and the running belief while acting.
 The policy sees the running-normalised (μ_b, logvar_b) next to its trunk features (the context). With a decoder
 the context is detached and the ELBO trains the head; without one the critic loss does (RL², PEARL).
 Imaginary rows (a share of the meta-episodes of each batch) get decoder rewards and the belief the head infers
-from them; they reach the critic and actor only, never the head or the decoder.
+from them; they reach the critic and actor only, never the head or the decoder. So do meta-episodes collected in
+an imaginary task (task id IMAGINARY_TASK, imagine.collect): the policy learns from them, the ELBO skips them.
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from srl.belief.base import BeliefHead, Transitions
-from srl.belief.imagine import Imaginer
+from srl.belief.imagine import IMAGINARY_TASK, ImaginaryTask, Imaginer
 from srl.belief.normalize import RunningNorm
 
 
@@ -68,54 +69,64 @@ class BeliefLearner(nn.Module):
     # ---------------------------------------------------------------- training
     def policy_context(self, batch: dict[str, Tensor], encode: Callable[[Tensor], Tensor]) -> PolicyContext:
         """Beliefs of the batch's meta-episodes (latents by `encode`, no grad) at its policy rows."""
-        obs = batch["meta_obs"]  # (M, F, k*C, H, W)
-        num_meta, num_frames = obs.shape[:2]
-        latent = encode(obs.flatten(0, 1)).unflatten(0, (num_meta, num_frames))  # (M, F, D)
-        index = batch["meta_z"].long()  # (M, W)
-        seq = Transitions(z=_rows(latent, torch.arange(num_meta, device=index.device), index),
-                          action=batch["meta_action"], reward=batch["meta_reward"].unsqueeze(-1),
-                          z_next=_rows(latent, torch.arange(num_meta, device=index.device), index + 1))
-        mask = batch["meta_mask"]  # (M, W)
+        seq, mask = sequences(batch, encode)  # (M, W, ·), (M, W)
+        num_meta = mask.shape[0]
+        row = batch["meta_row"].long()
         states = self.head.states(seq, mask)  # one pass for the policy's beliefs and the ELBO
         beliefs = self.head.policy_input(self.head.belief(states))  # (M, W+1, 2d)
         valid = torch.arange(mask.shape[1] + 1, device=mask.device) <= mask.sum(1, keepdim=True)  # (M, W+1)
         self.norm.update(beliefs[valid])
         contexts = self.norm(beliefs)
-        row, prefix, next_prefix = batch["meta_row"].long(), batch["prefix"].long(), batch["next_prefix"].long()
+        prefix, next_prefix = batch["prefix"].long(), batch["next_prefix"].long()
         context, next_context = _rows(contexts, row, prefix), _rows(contexts, row, next_prefix).detach()
         reward = batch["reward"]
-        loss, metrics = self.head.loss(seq, mask, states)
+        loss, metrics = self._head_loss(seq, mask, states, batch["meta_task"] != IMAGINARY_TASK)
         if self.imaginer is not None:
             with torch.no_grad():
-                imagined = self._imagine(seq, mask, batch["meta_task"])
+                imagined = self._imagine(seq, mask, batch["meta_task"]) if self.imaginer.cfg.fraction else None
             # The same keys on every logged update (update.csv's header is fixed by its first row).
             metrics["imaginary_rows"] = metrics["imaginary_reward"] = torch.zeros(())
+            metrics["imaginary_collected"] = (batch["meta_task"] == IMAGINARY_TASK).float().mean()
             if imagined is not None:
                 metas, imaginary_reward, imaginary_contexts = imagined  # (R,), (R, W), (R, W+1, 2d)
                 slot = torch.full((num_meta,), -1, dtype=torch.long, device=row.device)
                 slot[metas] = torch.arange(len(metas), device=row.device)
-                rows = slot[row]  # (B,) index into the relabelled meta-episodes, -1 for real rows
-                real = rows < 0
+                rows = slot[row]  # (B,) index into the relabelled meta-episodes, -1 for the others
+                kept = rows < 0
                 r = rows.clamp(min=0)
                 weight = batch["nstep_weight"]  # (B, n)
                 n_step = (weight * _rows(imaginary_reward.unsqueeze(-1), r, batch["nstep_index"].long())
                           .squeeze(-1)).sum(1, keepdim=True)
-                reward = torch.where(real.unsqueeze(1), reward, n_step)
-                context = torch.where(real.unsqueeze(1), context, _rows(imaginary_contexts, r, prefix))
-                next_context = torch.where(real.unsqueeze(1), next_context, _rows(imaginary_contexts, r, next_prefix))
-                metrics["imaginary_rows"] = (~real).float().mean()
+                reward = torch.where(kept.unsqueeze(1), reward, n_step)
+                context = torch.where(kept.unsqueeze(1), context, _rows(imaginary_contexts, r, prefix))
+                next_context = torch.where(kept.unsqueeze(1), next_context, _rows(imaginary_contexts, r, next_prefix))
+                metrics["imaginary_rows"] = (~kept).float().mean()
                 metrics["imaginary_reward"] = imaginary_reward.sum() / mask[metas].sum().clamp(min=1)
         return PolicyContext(context, next_context, reward, loss, metrics)
 
+    def _head_loss(self, seq: Transitions, mask: Tensor, states: Any,
+                   real: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """The head's loss on the real meta-episodes (real (M,)): imaginary ones train the policy only."""
+        if bool(real.all()):
+            return self.head.loss(seq, mask, states)
+        if not bool(real.any()):
+            # All imaginary (rare): no gradient for the head, but the same metric keys (update.csv's header).
+            loss, metrics = self.head.loss(seq, mask, states)
+            return loss * 0.0, metrics
+        rows = real.nonzero().squeeze(1)
+        sub = Transitions(*(x[rows] for x in (seq.z, seq.action, seq.reward, seq.z_next)))
+        picked = states[rows] if isinstance(states, Tensor) else tuple(x[rows] for x in states)
+        return self.head.loss(sub, mask[rows], picked)
+
     def _imagine(self, seq: Transitions, mask: Tensor, task: Tensor) -> tuple[Tensor, Tensor, Tensor] | None:
-        """Relabel a `fraction` of the meta-episodes: (their indices (R,), rewards (R, W), contexts (R, W+1, 2d))."""
-        num_meta = mask.shape[0]
-        count = max(1, round(self.imaginer.cfg.fraction * num_meta))
-        metas = torch.arange(count, device=mask.device)  # the batch's meta-episodes are in random order already
+        """Relabel a `fraction` of the real meta-episodes: (indices (R,), rewards (R, W), contexts (R, W+1, 2d))."""
+        real = (task != IMAGINARY_TASK).nonzero().squeeze(1)  # the batch's meta-episodes are in random order already
+        count = max(1, round(self.imaginer.cfg.fraction * len(real)))
+        metas = real[:count]
         sources = sources_mask = None
         n = self.imaginer.n_sources
         if n:
-            picks = [distinct_tasks(task, n) for _ in range(count)]
+            picks = [distinct_tasks(task, n) for _ in range(len(metas))]
             keep = [i for i, p in enumerate(picks) if p is not None]
             if not keep:
                 return None  # the batch holds fewer than n distinct training tasks
@@ -123,20 +134,49 @@ class BeliefLearner(nn.Module):
             src = torch.stack([picks[i] for i in keep])  # (R, n)
             sources = Transitions(*(x[src] for x in (seq.z, seq.action, seq.reward, seq.z_next)))
             sources_mask = mask[src]
+        if not len(metas):
+            return None
         sub = Transitions(*(x[metas] for x in (seq.z, seq.action, seq.reward, seq.z_next)))
         reward = self.imaginer(sub, mask[metas], sources, sources_mask)  # (R, W, 1)
         relabelled = Transitions(sub.z, sub.action, reward, sub.z_next)
         contexts = self.norm(self.head.policy_input(self.head(relabelled, mask[metas])))
         return metas, reward.squeeze(-1), contexts
 
+    @torch.no_grad()
+    def imaginary_task(self, batch: dict[str, Tensor], encode: Callable[[Tensor], Tensor]) -> ImaginaryTask | None:
+        """A task for an imaginary collection meta-episode, its n sources drawn from `batch` (whole meta-episodes,
+        as sample_meta(window=0) gives); None when it holds fewer than n distinct training tasks."""
+        n = self.imaginer.n_sources
+        if not n:
+            return self.imaginer.task()
+        pick = distinct_tasks(batch["meta_task"], n)
+        if pick is None:
+            return None
+        keys = ("meta_obs", "meta_z", "meta_action", "meta_reward", "meta_mask")
+        seq, mask = sequences({k: batch[k][pick] for k in keys}, encode)
+        return self.imaginer.task(Transitions(*(x.unsqueeze(0) for x in (seq.z, seq.action, seq.reward,
+                                                                        seq.z_next))), mask.unsqueeze(0))
+
+
+def sequences(batch: dict[str, Tensor], encode: Callable[[Tensor], Tensor]) -> tuple[Transitions, Tensor]:
+    """The transition sequences (M, W, ·) and mask (M, W) of a meta batch, its frames encoded by `encode`."""
+    obs = batch["meta_obs"]  # (M, F, k*C, H, W)
+    num_meta, num_frames = obs.shape[:2]
+    latent = encode(obs.flatten(0, 1)).unflatten(0, (num_meta, num_frames))  # (M, F, D)
+    index = batch["meta_z"].long()  # (M, W)
+    meta = torch.arange(num_meta, device=index.device)
+    seq = Transitions(z=_rows(latent, meta, index), action=batch["meta_action"],
+                      reward=batch["meta_reward"].unsqueeze(-1), z_next=_rows(latent, meta, index + 1))
+    return seq, batch["meta_mask"]
+
 
 def distinct_tasks(task: Tensor, n: int) -> Tensor | None:
-    """Indices of n meta-episodes with pairwise different task ids, drawn at random; None if there are fewer."""
+    """Indices of n real meta-episodes with pairwise different task ids, drawn at random; None if there are fewer."""
     order = torch.randperm(len(task), device=task.device)
     picked, seen = [], set()
     for i in order.tolist():
         t = int(task[i])
-        if t not in seen:
+        if t != IMAGINARY_TASK and t not in seen:
             seen.add(t)
             picked.append(i)
             if len(picked) == n:
