@@ -1,7 +1,7 @@
 """Meta-RL learning check on the pixel gridworld (CPU): does a belief beat belief=none on TEST goals, and does
 imagine=ldm help on that out-of-distribution split?
 
-    python scripts/meta_learning_check.py [--seeds 3] [--frames 12000] [--workers 2] [--out DIR] [overrides ...]
+    python scripts/meta_learning_check.py [--seeds 5] [--frames 12000] [--workers 2] [--out DIR] [overrides ...]
 
 Runs already in --out are kept (re-running into a run directory resumes or skips it), and the comparison covers
 every run there, at the largest evaluation frame all of them reached (srl.compare's rule).
@@ -14,7 +14,7 @@ success. Those evaluations act with the policy mean, which on this gridworld can
 trained from (σ 0.1 draws) does not, so last it evaluates each final checkpoint with `eval.py policy=sample`
 (`--sample-repeats` meta-episodes per task) and prints the same statistics of that last-rollout test return. The
 setting is deliberately small (gridworld/5 at 32x32 pixels, 3 rollouts of 20 steps, small networks) so the whole
-check fits about 70 minutes on 2 cores; extra arguments are train.py overrides applied to every run. The reward is
+check (5 seeds) fits about 70 minutes on 2 cores; extra arguments are train.py overrides applied to every run. The reward is
 VariBAD's (task.reward_mode=varibad: −0.1 per step, 1 per step on the goal, no early end), so a return counts how
 soon the goal is found and returned to; a memoryless agent cannot stay on a goal it cannot see, and its best is one
 fixed path.
@@ -84,13 +84,13 @@ def sampled_table(scores: dict[str, list[float]], reps: int) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--first-seed", type=int, default=1, help="add seeds to an --out that has earlier ones")
     parser.add_argument("--frames", type=int, default=12000, help="training frames per run")
     parser.add_argument("--workers", type=int, default=2, help="runs at a time (one thread each)")
     parser.add_argument("--out", type=Path, default=None, help="default: runs/meta_check/<time>")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
-    parser.add_argument("--sample-repeats", type=int, default=4, help="meta-episodes per task, sampled evaluation")
+    parser.add_argument("--sample-repeats", type=int, default=12, help="meta-episodes per task, sampled evaluation")
     parser.add_argument("overrides", nargs="*", help="extra train.py overrides for every run")
     args = parser.parse_args()
     out = (args.out or ROOT / "runs" / "meta_check" / time.strftime("%Y.%m.%d_%H%M%S")).resolve()
