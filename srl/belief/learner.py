@@ -123,6 +123,8 @@ class BeliefLearner(nn.Module):
         real = (task != IMAGINARY_TASK).nonzero().squeeze(1)  # the batch's meta-episodes are in random order already
         count = max(1, round(self.imaginer.cfg.fraction * len(real)))
         metas = real[:count]
+        if not len(metas):
+            return None  # every meta-episode of the batch was collected in an imaginary task
         sources = sources_mask = None
         n = self.imaginer.n_sources
         if n:
@@ -134,8 +136,6 @@ class BeliefLearner(nn.Module):
             src = torch.stack([picks[i] for i in keep])  # (R, n)
             sources = Transitions(*(x[src] for x in (seq.z, seq.action, seq.reward, seq.z_next)))
             sources_mask = mask[src]
-        if not len(metas):
-            return None
         sub = Transitions(*(x[metas] for x in (seq.z, seq.action, seq.reward, seq.z_next)))
         reward = self.imaginer(sub, mask[metas], sources, sources_mask)  # (R, W, 1)
         relabelled = Transitions(sub.z, sub.action, reward, sub.z_next)
