@@ -7,17 +7,17 @@ Runs already in --out are kept (re-running into a run directory resumes or skips
 every run there, at the largest evaluation frame all of them reached (srl.compare's rule).
 
 Trains belief=none, belief=gru and belief=gru imagine=ldm (half of the collection meta-episodes act in imaginary
-tasks, nothing relabelled) for each seed (one thread per run, `--workers` runs at a
-time), then scores the last-rollout return on the test goals at the final evaluation with srl.compare (IQM and mean
-with stratified-bootstrap 95% CIs, probability of improvement) and prints its Markdown table, then the same for
-success. Those evaluations act with the policy mean, which on this gridworld can get stuck where the policy it was
-trained from (σ 0.1 draws) does not, so last it evaluates each final checkpoint with `eval.py policy=sample`
-(`--sample-repeats` meta-episodes per task) and prints the same statistics of that last-rollout test return. The
-setting is deliberately small (gridworld/5 at 32x32 pixels, 3 rollouts of 20 steps, small networks) so the whole
-check (5 seeds) fits about 70 minutes on 2 cores; extra arguments are train.py overrides applied to every run. The reward is
-VariBAD's (task.reward_mode=varibad: −0.1 per step, 1 per step on the goal, no early end), so a return counts how
-soon the goal is found and returned to; a memoryless agent cannot stay on a goal it cannot see, and its best is one
-fixed path.
+tasks, nothing relabelled) for each seed (one thread per run, `--workers` runs at a time), then scores the
+last-rollout return on the test goals at the final evaluation with srl.compare (IQM and mean with
+stratified-bootstrap 95% CIs, probability of improvement) and prints its Markdown table, then the same for success.
+Those evaluations act with the policy mean, which on this gridworld can get stuck where the policy it was trained
+from (σ 0.1 draws) does not, so last it evaluates each final checkpoint with `eval.py policy=sample`
+(`--sample-repeats` seeded meta-episodes per task) and prints the same statistics of that last-rollout test return.
+The setting is deliberately small (gridworld/5 at 32x32 pixels, 3 rollouts of 20 steps, small networks) so the
+whole check (5 seeds) fits about 70 minutes on 2 cores; extra arguments are train.py overrides applied to every
+run. The reward is VariBAD's (task.reward_mode=varibad: −0.1 per step, 1 per step on the goal, no early end), so a
+return counts how soon the goal is found and returned to; a memoryless agent cannot stay on a goal it cannot see,
+and its best is one fixed path.
 """
 from __future__ import annotations
 
