@@ -1,0 +1,70 @@
+"""scripts/imaginary_reward_maps.py: decoder reward maps of real and LDM-mixed beliefs on the gridworld."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from srl.belief.decoder import RewardDecoder
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+import imaginary_reward_maps as maps  # noqa: E402
+
+from test_meta import TINY, run  # noqa: E402
+
+
+def test_reward_maps_are_the_decoder_on_each_belief_and_cell():
+    torch.manual_seed(0)
+    decoder = RewardDecoder(belief_dim=3, latent_dim=4, action_dim=2, hidden_dim=8, p_drop=0.5)
+    beliefs, z = torch.randn(3, 3), torch.randn(5, 4)
+    out = maps.reward_maps(decoder, beliefs, z, action_dim=2, draws=0)
+    with torch.no_grad():
+        loop = [[float(decoder(beliefs[k:k + 1], z[c:c + 1], torch.zeros(1, 2), z[c:c + 1], dropout=False))
+                 for c in range(5)] for k in range(3)]
+    np.testing.assert_allclose(out, loop, rtol=1e-6)
+    # Without dropout every draw is that output, so the mean over draws is too (the mean is over draws only).
+    decoder.p_drop = 0.0
+    np.testing.assert_allclose(maps.reward_maps(decoder, beliefs, z, 2, draws=7), out, rtol=1e-6)
+
+
+def test_summary_counts_peaks_by_ring_source_and_split():
+    # 2x2 grid: cells 0..3, ring 0 for cell 0 and ring 1 for the rest; goals on cells 0 and 3.
+    ring, goal_cell = np.array([0, 1, 1, 1]), np.array([0, 3])
+    real = np.array([[0.9, 0.1, 0.0, 0.0],  # peaks on its goal
+                     [0.0, 0.0, 0.8, 0.3]])  # peaks on cell 2, not its goal 3
+    mixed = np.array([[0.0, 0.0, 0.1, 0.5],  # cell 3: ring 1, a source
+                      [0.0, 0.7, 0.1, 0.0],  # cell 1: ring 1, no source
+                      [0.4, 0.0, 0.1, 0.0]])  # cell 0: ring 0, a source
+    sources = np.array([[0, 1], [0, 1], [1, 0]])
+    s = maps.summarize(real, goal_cell, mixed, sources, ring, test_rings={1})
+    assert s["real_peak_on_goal"] == 0.5
+    np.testing.assert_allclose(s["real_peak_reward"], 0.85)
+    assert s["mixtures"] == 3 and s["mixture_peak_rings"] == {0: 1, 1: 2}
+    np.testing.assert_allclose([s["mixture_peak_on_test_rings"], s["mixture_peak_at_a_source"]], [2 / 3, 2 / 3])
+    np.testing.assert_allclose(s["mixture_peak_reward"], (0.5 + 0.7 + 0.4) / 3)
+
+
+def test_script_reports_a_trained_run_and_refuses_one_without_a_decoder_or_checkpoint(tmp_path):
+    ldm, rl2 = tmp_path / "ldm", tmp_path / "rl2"
+    for run_dir, heads in ((ldm, ["belief=gru", "imagine=ldm", "imagine.n_mix=3"]),
+                           (rl2, ["belief=gru", "belief.decoder=false"])):
+        result = run(str(ROOT / "train.py"), *TINY, *heads, f"hydra.run.dir={run_dir}", cwd=tmp_path)
+        assert result.returncode == 0, result.stderr[-2000:]
+    script = str(ROOT / "scripts" / "imaginary_reward_maps.py")
+    result = run(script, str(ldm), "--mixtures", "20", "--draws", "4", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    summary = json.loads((ldm / "reward_maps.json").read_text())
+    assert summary == json.loads(result.stdout)
+    assert summary["n_mix"] == 3 and summary["train_rings"] == [2, 4] and summary["test_rings"] == [3]
+    assert summary["mixtures"] == 20 and sum(summary["mixture_peak_rings"].values()) == 20
+    on_test = summary["mixture_peak_rings"]["3"] / 20
+    np.testing.assert_allclose(summary["mixture_peak_on_test_rings"], on_test)
+    assert (ldm / "reward_maps.png").stat().st_size > 0
+    result = run(script, str(rl2), cwd=tmp_path)
+    assert result.returncode != 0 and "need a gridworld meta-RL run with a belief decoder" in result.stderr
+    assert not (rl2 / "reward_maps.json").exists()
+    result = run(script, str(tmp_path / "elsewhere"), cwd=tmp_path)
+    assert result.returncode != 0 and "elsewhere/checkpoint.pt does not exist" in result.stderr
