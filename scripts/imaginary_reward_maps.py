@@ -105,7 +105,8 @@ def plot(path: Path, real: np.ndarray, mixed: np.ndarray, goals: list[np.ndarray
             ax.plot(cols, rows, "wo", fillstyle="none", markersize=10)
             ax.plot(*np.unravel_index(grid.argmax(), grid.shape)[::-1], "rx")
             ax.set_title(f"{title} {c}: peak {grid.max():.2f}", fontsize=7)
-            ax.set_xticks([]), ax.set_yticks([])
+            ax.set_xticks([])
+            ax.set_yticks([])
     fig.savefig(path, dpi=100, bbox_inches="tight")
 
 
