@@ -191,12 +191,15 @@ def wait_for_progress(proc: subprocess.Popen, run_dir: Path, frame: int, timeout
         time.sleep(0.25)
 
 
-def wait_for_file(proc: subprocess.Popen, run_dir: Path, kind: str, timeout: float) -> str:
-    """Block until the write `kind` targets is in progress (its temporary file exists); returns its name, or ''.
+def wait_for_file(proc: subprocess.Popen, run_dir: Path, kind: str, min_frame: int, timeout: float) -> str:
+    """Block until a write `kind` targets is in progress (its temporary file exists) once train.csv has reached
+    `min_frame`; returns its name, or ''.
 
     The child is stopped (SIGSTOP) as soon as the event is read; if the file is already renamed away (small
-    writes finish in a millisecond), it is continued and the next write is waited for. So when this returns a
-    name, the child is stopped inside that write and the caller's SIGKILL lands there.
+    writes finish in a millisecond) or the run is not yet at `min_frame`, it is continued and the next write is
+    waited for. So when this returns a name, the child is stopped inside that write and the caller's SIGKILL
+    lands there. The frame is checked per event, not polled before watching: a short run can pass its last
+    write between two polls.
     """
     watcher = InotifyWatcher()
     try:
@@ -211,7 +214,7 @@ def wait_for_file(proc: subprocess.Popen, run_dir: Path, kind: str, timeout: flo
                 if not wanted:
                     continue
                 os.kill(proc.pid, signal.SIGSTOP)
-                if kind == "checkpoint-rotate" or path.exists():
+                if (kind == "checkpoint-rotate" or path.exists()) and last_frame(run_dir) >= min_frame:
                     return path.name
                 os.kill(proc.pid, signal.SIGCONT)
         return ""
@@ -327,10 +330,8 @@ def run_harness(kills: int = 20, seed: int = 0, frames: int = 1200, workdir: Pat
         elif kind == "random":
             wait_for_progress(proc, run_dir, target, EVENT_TIMEOUT_S)
             time.sleep(rng.uniform(0.0, 3.0))
-        else:
-            wait_for_progress(proc, run_dir, target, EVENT_TIMEOUT_S)
-            if not wait_for_file(proc, run_dir, kind, EVENT_TIMEOUT_S):
-                record.snapshot_problems.append(f"the {kind} never started; killed at the timeout")
+        elif not wait_for_file(proc, run_dir, kind, target, EVENT_TIMEOUT_S):
+            record.snapshot_problems.append(f"the {kind} never started; killed at the timeout")
         if proc.poll() is not None:
             record.snapshot_problems.append(f"train.py exited ({proc.returncode}) before the kill: "
                                             + log_path.read_text(errors='replace')[-400:])
