@@ -26,6 +26,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # srl, also when it is not installed
+from srl.evaluate import env_state  # noqa: E402
+
 MOVE = {(1, 0): (0.0, -1.0), (0, 1): (1.0, 0.0), (0, 0): (0.0, 0.0)}  # (drow, dcol) -> action (gridworld.py)
 
 
@@ -59,7 +61,8 @@ def summarize(real: np.ndarray, goal_cell: np.ndarray, mixed: np.ndarray, source
 
 
 def cell_latents(env, agent, size: int, frame_stack: int) -> torch.Tensor:
-    """z (size², D) of the agent standing on each cell, row-major: walk there from (0, 0), then stay a frame stack."""
+    """What the belief reads (size², D) of the agent standing on each cell, row-major (z, or the env state with
+    belief.input=state): walk there from (0, 0), then stay a frame stack."""
     latents = []
     for row, col in itertools.product(range(size), range(size)):
         obs, _ = env.reset()
@@ -67,7 +70,7 @@ def cell_latents(env, agent, size: int, frame_stack: int) -> torch.Tensor:
             obs, *_ = env.step(np.array(MOVE[move], np.float32))
         if env.unwrapped.pos != (row, col):
             raise RuntimeError(f"walking to cell {(row, col)} ended on {env.unwrapped.pos}")
-        latents.append(agent.latent(obs))
+        latents.append(agent.belief_input(obs, env_state(agent, env)))
     return torch.cat(latents)
 
 
@@ -80,10 +83,11 @@ def final_belief(env, agent, task, rollouts: int, step: int) -> torch.Tensor:
         obs, _ = env.reset()
         done = False
         while not done:
-            z = agent.latent(obs)
+            z = agent.belief_input(obs, env_state(agent, env))
             action = agent.act(obs, step, eval_mode=True, context=context, sample=True)
             obs, reward, terminated, truncated, _ = env.step(action)
-            state, context = learner.observe(state, z, torch.as_tensor(action).unsqueeze(0), reward, agent.latent(obs))
+            z_next = agent.belief_input(obs, env_state(agent, env))
+            state, context = learner.observe(state, z, torch.as_tensor(action).unsqueeze(0), reward, z_next)
             done = terminated or truncated
     return learner.head.belief(state)[0][0]
 
@@ -125,7 +129,7 @@ def main() -> int:
     from srl.config import config_from_yaml
     from srl.envs import make_env
     from srl.tasks import chebyshev_ring, make_family
-    from srl.trainer import check_compatible, load_agent_state, make_agent
+    from srl.trainer import belief_state_dim, check_compatible, load_agent_state, make_agent
 
     path = args.run_dir / "checkpoint.pt"
     try:
@@ -141,7 +145,7 @@ def main() -> int:
     torch.manual_seed(args.seed)
     env = make_env(cfg.task, cfg.render, args.seed)
     check_compatible(payload, env.observation_space.shape, env.action_space.shape[0], path)
-    agent = make_agent(cfg, env.observation_space.shape, env.action_space.shape[0])
+    agent = make_agent(cfg, env.observation_space.shape, env.action_space.shape[0], belief_state_dim(cfg, env))
     load_agent_state(agent, payload, payload["config"], path)
     family, size = make_family(cfg.task.name, cfg.seed), int(cfg.task.name.split("/")[1])
 

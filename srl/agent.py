@@ -68,14 +68,16 @@ class DrQV2Agent:
 
     def __init__(self, obs_shape: tuple[int, ...], action_dim: int, cfg: AgentConfig, aux_cfg, task: TaskConfig,
                  dynamics_cfg: DynamicsConfig, device: torch.device, precision: str = "fp32",
-                 belief_cfg: Any = None, imagine_cfg: Any = None):
+                 belief_cfg: Any = None, imagine_cfg: Any = None, state_dim: int = 0):
+        """state_dim > 0: the belief reads the env's state of that size (belief.input=state), not z."""
         self.cfg, self.task, self.device, self.action_dim = cfg, task, device, action_dim
+        self.state_dim = state_dim
         self.precision = precision
         self.encoder = Encoder(obs_shape[0], obs_shape[-1]).to(device)
         repr_dim = self.encoder.repr_dim
         # Meta-RL: the belief of SPEC §6 (None for belief=none); its context widens the actor and critic inputs.
-        self.belief = (make_learner(belief_cfg, imagine_cfg or {"name": "none"}, cfg.feature_dim, action_dim,
-                                    task.suite) if belief_cfg is not None else None)
+        self.belief = (make_learner(belief_cfg, imagine_cfg or {"name": "none"}, state_dim or cfg.feature_dim,
+                                    action_dim, task.suite) if belief_cfg is not None else None)
         if self.belief is not None:
             self.belief.to(device)
         self.context_dim = self.belief.context_dim if self.belief is not None else 0
@@ -147,6 +149,12 @@ class DrQV2Agent:
     def latent(self, obs: np.ndarray) -> Tensor:
         """z (1, feature_dim) of one observation: what the belief head reads."""
         return self._encode(torch.as_tensor(obs, device=self.device).unsqueeze(0))
+
+    def belief_input(self, obs: np.ndarray, state: np.ndarray | None) -> Tensor:
+        """What the belief reads of one step, (1, ·): the env's `state` with state_dim, else z of obs."""
+        if self.state_dim:
+            return torch.as_tensor(state, device=self.device).unsqueeze(0)
+        return self.latent(obs)
 
     def update(self, batch: dict[str, Tensor], step: int, log: bool = False) -> dict[str, float]:
         """One DrQ-v2 update (critic + aux, dynamics, actor, target); metrics only when `log`."""

@@ -97,6 +97,12 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[object, str]:
             # Fail before anything runs: meta-RL needs a task family, and the imaginer must suit the head.
             make_family(config.task.name, config.seed)
             make_learner(config.belief, config.imagine, config.agent.feature_dim, 1, config.task.suite)
+            if getattr(config.belief, "input", "latent") == "state":
+                from srl.envs import STATE_SUITES
+
+                if config.task.suite not in STATE_SUITES:
+                    raise ValueError(f"belief.input=state: task {config.task.name} has no low-dimensional state "
+                                     f"(suites with one: {', '.join(STATE_SUITES)}); use belief.input=latent")
         return config, text
     except (ValueError, OmegaConfBaseException) as e:
         raise UserError(str(e).strip()) from e
@@ -154,13 +160,13 @@ def evaluate(cfg: DictConfig) -> dict:
         setup_gl(train_cfg.render.backend)
         from srl.envs import make_env
         from srl.evaluate import run_episodes
-        from srl.trainer import check_compatible, load_agent_state, make_agent
+        from srl.trainer import belief_state_dim, check_compatible, load_agent_state, make_agent
 
         env = make_env(train_cfg.task, train_cfg.render, cfg.seed)
         torch.manual_seed(cfg.seed)  # the policy's draws (policy=sample) repeat as the env's do
         obs_shape, action_dim = env.observation_space.shape, env.action_space.shape[0]
         check_compatible(payload, obs_shape, action_dim, path)
-        agent = make_agent(train_cfg, obs_shape, action_dim)
+        agent = make_agent(train_cfg, obs_shape, action_dim, belief_state_dim(train_cfg, env))
         load_agent_state(agent, payload, payload["config"], path)
         video = path.parent / "videos" / f"eval_{path.stem}.mp4" if cfg.video else None
         if train_cfg.is_meta:

@@ -84,9 +84,9 @@ class DrMAgent(DrQV2Agent):
 
     def __init__(self, obs_shape: tuple[int, ...], action_dim: int, cfg: DrMConfig, aux_cfg, task: TaskConfig,
                  dynamics_cfg: DynamicsConfig, device: torch.device, precision: str = "fp32",
-                 belief_cfg: Any = None, imagine_cfg: Any = None):
+                 belief_cfg: Any = None, imagine_cfg: Any = None, state_dim: int = 0):
         super().__init__(obs_shape, action_dim, cfg, aux_cfg, task, dynamics_cfg, device, precision, belief_cfg,
-                         imagine_cfg)
+                         imagine_cfg, state_dim)
         self.value = ValueNetwork(self.encoder.repr_dim, cfg.feature_dim, cfg.hidden_dim,
                                   self.context_dim).to(device)
         self.value_opt = torch.optim.Adam(self.value.parameters(), lr=cfg.lr)

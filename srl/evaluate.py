@@ -18,6 +18,11 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 20, scale: int 
             writer.append_data(np.ascontiguousarray(frame.transpose(1, 2, 0).repeat(scale, 0).repeat(scale, 1)))
 
 
+def env_state(agent, env) -> np.ndarray | None:
+    """The env's state when the agent's belief reads it (belief.input=state), else None."""
+    return env.unwrapped.state() if agent.state_dim else None
+
+
 def run_episodes(env, agent, num_episodes: int, step: int, video_path: Path | None = None,
                  sample: bool = False) -> dict:
     """Run `num_episodes` with the policy mean (draws at the step's σ with `sample`); returns mean/std/min/max
@@ -71,7 +76,7 @@ def run_meta_episodes(env, agent, tasks: list, rollouts: int, step: int, video_p
         state, context = belief.reset(agent.device) if belief is not None else (None, None)
         for k in range(rollouts):
             obs, info = env.reset()
-            z = agent.latent(obs) if belief is not None else None
+            z = agent.belief_input(obs, env_state(agent, env)) if belief is not None else None
             if frames is not None and i == j == 0:
                 frames.append(obs[-3:])
             done, length = False, 0
@@ -79,7 +84,7 @@ def run_meta_episodes(env, agent, tasks: list, rollouts: int, step: int, video_p
                 action = agent.act(obs, step, eval_mode=True, context=context, sample=sample)
                 obs, reward, terminated, truncated, info = env.step(action)
                 if belief is not None:
-                    z_next = agent.latent(obs)
+                    z_next = agent.belief_input(obs, env_state(agent, env))
                     action_t = torch.as_tensor(action, device=agent.device).unsqueeze(0)
                     state, context = belief.observe(state, z, action_t, reward, z_next)
                     z = z_next

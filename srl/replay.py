@@ -45,7 +45,7 @@ class ReplayBuffer:
 
     def __init__(self, capacity: int, frame_shape: tuple[int, ...], action_dim: int, frame_stack: int,
                  nstep: int, discount: float, seq_len: int = 0, seq_obs: int = 0,
-                 save_dir: str | os.PathLike | None = None, meta: bool = False) -> None:
+                 save_dir: str | os.PathLike | None = None, meta: bool = False, state_dim: int = 0) -> None:
         if capacity <= 0 or action_dim <= 0 or frame_stack <= 0 or nstep <= 0:
             raise ValueError("capacity, action_dim, frame_stack and nstep must be positive")
         if not 0 <= seq_obs <= seq_len:
@@ -61,6 +61,9 @@ class ReplayBuffer:
         self.num_slots = capacity + max(capacity // 50, 1000)
 
         self._frames = np.empty((self.num_slots, *self.frame_shape), np.uint8)
+        # The env's low-dim state of each frame (state_dim > 0: a belief with belief.input=state reads it).
+        self.state_dim = state_dim
+        self._states = np.empty((self.num_slots, state_dim), np.float32) if state_dim else None
         # One row per slot. A new per-transition field (task id, meta-episode id, rollout index) is one more entry
         # here and an argument of add(): storing, eviction, persistence and sample() all iterate over this dict.
         self._fields = {
@@ -89,14 +92,18 @@ class ReplayBuffer:
             self._next_index = max((index + 1 for index, _, _ in self._episode_files()), default=0)
 
     # ---------------------------------------------------------------- adding
-    def add_first(self, frame: np.ndarray) -> None:
-        """Start an episode with its reset frame, uint8 (C, H, W)."""
+    def add_first(self, frame: np.ndarray, state: np.ndarray | None = None) -> None:
+        """Start an episode with its reset frame, uint8 (C, H, W) [and the env's state (S,), with state_dim]."""
         if self._pending is not None and self._pending["reward"]:
             raise RuntimeError("add_first() inside an unfinished episode: call end_episode() first")
         self._pending = {"frame": [self._checked_frame(frame)], **{name: [] for name in self._fields}}
+        if self.state_dim:
+            self._pending["state"] = [self._checked_state(state)]
 
-    def add(self, action: np.ndarray, reward: float, discount: float, frame: np.ndarray, **meta: int) -> None:
-        """Append one transition: the action taken, its reward, discount (0 on termination) and the new frame.
+    def add(self, action: np.ndarray, reward: float, discount: float, frame: np.ndarray,
+            state: np.ndarray | None = None, **meta: int) -> None:
+        """Append one transition: the action taken, its reward, discount (0 on termination), the new frame [and
+        the env's state after it, with state_dim].
 
         A meta replay also needs task_id, meta_id, rollout and meta_step (the transitions before this one in its
         meta-episode).
@@ -111,6 +118,8 @@ class ReplayBuffer:
         for name, value in meta.items():
             self._pending[name].append(value)
         self._pending["frame"].append(self._checked_frame(frame))
+        if self.state_dim:
+            self._pending["state"].append(self._checked_state(state))
 
     def discard_episode(self) -> None:
         """Drop the episode being collected (e.g. after a simulator fault); nothing of it is stored."""
@@ -121,7 +130,7 @@ class ReplayBuffer:
         pending, self._pending = self._pending, None
         if pending is None or not pending["reward"]:
             raise RuntimeError("end_episode() needs add_first() and at least one add()")
-        episode = {"frame": np.stack(pending.pop("frame"))}
+        episode = {key: np.stack(pending.pop(key)) for key in self._per_frame}
         episode.update({name: np.asarray(values, self._fields[name].dtype) for name, values in pending.items()})
         index = self._next_index
         evicted = self._store(episode, index)
@@ -138,6 +147,17 @@ class ReplayBuffer:
             raise ValueError(f"expected one uint8 frame of shape {self.frame_shape}, "
                              f"got {frame.dtype} {frame.shape} (pass the newest frame, not the stacked observation)")
         return frame.copy()  # the env may reuse its buffer
+
+    def _checked_state(self, state: np.ndarray | None) -> np.ndarray:
+        if state is None or np.shape(state) != (self.state_dim,):
+            raise ValueError(f"this replay stores the env's state with each frame: expected shape "
+                             f"({self.state_dim},), got {None if state is None else np.shape(state)}")
+        return np.asarray(state, np.float32).copy()
+
+    @property
+    def _per_frame(self) -> tuple[str, ...]:
+        """The episode keys with one entry per frame (L + 1); the fields have one per transition."""
+        return ("frame", "state") if self.state_dim else ("frame",)
 
     def _store(self, episode: dict[str, np.ndarray], index: int) -> list[tuple[int, int]]:
         """Evict the oldest episodes until `episode` fits, write it at the head; returns (index, length) evicted."""
@@ -166,6 +186,8 @@ class ReplayBuffer:
 
     def _write(self, episode: dict[str, np.ndarray], slots: np.ndarray) -> None:
         self._frames[slots] = episode["frame"]
+        if self.state_dim:
+            self._states[slots] = episode["state"]
         for name, array in self._fields.items():
             array[slots[:-1]] = episode[name]
             array[slots[-1]] = 0  # the last frame starts no transition
@@ -198,7 +220,8 @@ class ReplayBuffer:
     @property
     def nbytes(self) -> int:
         """Bytes of the ring slots that hold stored episodes (frames and per-transition fields)."""
-        per_slot = sum(array.nbytes for array in (self._frames, *self._fields.values())) // self.num_slots
+        arrays = (self._frames, *([self._states] if self.state_dim else []), *self._fields.values())
+        per_slot = sum(array.nbytes for array in arrays) // self.num_slots
         return self._num_slots_used * per_slot
 
     def max_meta_id(self) -> int:
@@ -265,8 +288,8 @@ class ReplayBuffer:
         window whose belief starts from the prior; transitions are then drawn after its first burn_in steps
         (unless it starts at step 0) and at least nstep before its end (unless it ends the meta-episode).
         Keys besides sample()'s (W = longest window, F = its frames, L + number of rollouts in it):
-          meta_obs (M, F, k*C, H, W) uint8 stacked obs of every frame; meta_z (M, W) frame of z_t (z_{t+1} is the
-          next frame); meta_action (M, W, A); meta_reward (M, W); meta_mask (M, W); meta_task (M,);
+          meta_obs (M, F, k*C, H, W) uint8 stacked obs of every frame (with state_dim: meta_state (M, F, S) the
+          env's state instead); meta_z (M, W) frame of z_t (z_{t+1} is the next frame); meta_action (M, W, A); meta_reward (M, W); meta_mask (M, W); meta_task (M,);
           meta_row (B,) which meta-episode; prefix (B,) transitions before it in its window (belief index) and
           next_prefix (B,) the same for next_obs; nstep_index, nstep_weight (B, n): reward = Σ_i weight_i ·
           meta_reward[meta_row, nstep_index_i] (the n-step sum, for relabelled rewards).
@@ -307,8 +330,10 @@ class ReplayBuffer:
             sizes = np.array([len(r[2]) for r in rows])
             mask = np.arange(width) < sizes[:, None]
             trans_slot = (self._starts[trans_episode] + trans_pos) % self.num_slots
+            frame_start = self._starts[frame_episode]
             batch_meta = {
-                "meta_obs": self._stack(self._starts[frame_episode], frame_pos),
+                **({"meta_state": self._states[(frame_start + frame_pos) % self.num_slots]} if self.state_dim
+                   else {"meta_obs": self._stack(frame_start, frame_pos)}),
                 "meta_z": meta_z, "meta_action": self._fields["action"][trans_slot],
                 "meta_reward": self._fields["reward"][trans_slot] * mask, "meta_mask": mask.astype(np.float32),
                 "meta_task": self._fields["task_id"][trans_slot[:, 0]],
@@ -367,11 +392,13 @@ class ReplayBuffer:
         try:
             # Our own file object: np.load(path) leaks its handle when the zip is unreadable.
             with open(path, "rb") as f, np.load(f, allow_pickle=False) as data:
-                episode = {name: data[name] for name in ("frame", *self._fields)}  # reads (and CRC-checks) all
+                episode = {name: data[name] for name in (*self._per_frame, *self._fields)}  # reads, CRC-checks all
         except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
             warnings.warn(f"skipping unreadable replay episode {path}: {exc!r}", stacklevel=3)
             return None
         expected = {"frame": ((length + 1, *self.frame_shape), self._frames.dtype)}
+        if self.state_dim:
+            expected["state"] = ((length + 1, self.state_dim), self._states.dtype)
         expected.update({name: ((length, *array.shape[1:]), array.dtype) for name, array in self._fields.items()})
         for name, (shape, dtype) in expected.items():
             if episode[name].shape != shape or episode[name].dtype != dtype:

@@ -18,7 +18,7 @@ from srl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_che
 from srl.config import TrainConfig
 from srl.drm import DrMAgent
 from srl.envs import make_env
-from srl.evaluate import run_episodes, run_meta_episodes
+from srl.evaluate import env_state, run_episodes, run_meta_episodes
 from srl.logger import Logger
 from srl.replay import ReplayBuffer, ReplayLoader
 from srl.tasks import Task, TaskFamily, make_family
@@ -31,10 +31,17 @@ PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
 AGENTS: dict[str, type[DrQV2Agent]] = {"drqv2": DrQV2Agent, "drm": DrMAgent}
 
 
-def make_agent(cfg: TrainConfig, obs_shape: tuple[int, ...], action_dim: int) -> DrQV2Agent:
+def belief_state_dim(cfg: TrainConfig, env) -> int:
+    """The size of the env state the belief reads (belief.input=state), else 0."""
+    reads_state = cfg.is_meta and cfg.belief.name != "none" and cfg.belief.input == "state"
+    return len(env.unwrapped.state()) if reads_state else 0
+
+
+def make_agent(cfg: TrainConfig, obs_shape: tuple[int, ...], action_dim: int, state_dim: int = 0) -> DrQV2Agent:
+    """The agent of cfg; state_dim: belief_state_dim's."""
     belief = cfg.belief if cfg.is_meta and cfg.belief.name != "none" else None
     agent = AGENTS[cfg.agent.name](obs_shape, action_dim, cfg.agent, cfg.aux, cfg.task, cfg.dynamics,
-                                   resolve_device(cfg.device), cfg.precision, belief, cfg.imagine)
+                                   resolve_device(cfg.device), cfg.precision, belief, cfg.imagine, state_dim)
     if cfg.compile:
         agent.compile()
     return agent
@@ -133,11 +140,13 @@ class Trainer:
         self.obs_shape = self.env.observation_space.shape
         self.action_dim = self.env.action_space.shape[0]
         checkpoint = self._latest_checkpoint()
-        self.agent = make_agent(cfg, self.obs_shape, self.action_dim)
+        state_dim = belief_state_dim(cfg, self.env)
+        self.agent = make_agent(cfg, self.obs_shape, self.action_dim, state_dim)
         self.replay = ReplayBuffer(cfg.replay.capacity, (3, *self.obs_shape[1:]),
                                    self.action_dim, cfg.task.frame_stack, cfg.agent.nstep, cfg.task.discount,
                                    seq_len=self.agent.seq_len, seq_obs=self.agent.seq_obs,
-                                   save_dir=run_dir / "replay" if cfg.replay.save else None, meta=cfg.is_meta)
+                                   save_dir=run_dir / "replay" if cfg.replay.save else None, meta=cfg.is_meta,
+                                   state_dim=state_dim)
         # Meta-RL (SPEC §6): training tasks of the family, N rollouts each; the belief resets per meta-episode.
         self.family = make_family(cfg.task.name, cfg.seed) if cfg.is_meta else None
         self.meta_episode = 0  # id of the meta-episode being collected
@@ -396,9 +405,10 @@ class Trainer:
                 self.belief_state, self.context = belief.reset(self.agent.device)
             self.imaginary = self._imaginary_task()
         obs, _ = self.env.reset(seed=seed)
-        self.replay.add_first(obs[-3:])
+        state = env_state(self.agent, self.env)
+        self.replay.add_first(obs[-3:], state)
         if belief is not None:
-            self.z = self.agent.latent(obs)
+            self.z = self.agent.belief_input(obs, state)
         return obs
 
     def _imaginary_task(self) -> ImaginaryTask | None:
@@ -423,16 +433,16 @@ class Trainer:
         if self.family is None:
             self.replay.add(action, reward, discount, obs[-3:])
             return reward
-        belief = self.agent.belief
+        belief, state = self.agent.belief, env_state(self.agent, self.env)
         if belief is not None:
-            z_next = self.agent.latent(obs)
+            z_next = self.agent.belief_input(obs, state)
             action_t = torch.as_tensor(action, device=self.agent.device).unsqueeze(0)
             if self.imaginary is not None:
                 reward = self.imaginary.reward(self.z, action_t, z_next)
             self.belief_state, self.context = belief.observe(self.belief_state, self.z, action_t, reward, z_next)
             self.z = z_next
         task_id = IMAGINARY_TASK if self.imaginary is not None else self.meta_task.id
-        self.replay.add(action, reward, discount, obs[-3:], task_id=task_id, meta_id=self.meta_episode,
+        self.replay.add(action, reward, discount, obs[-3:], state, task_id=task_id, meta_id=self.meta_episode,
                         rollout=self.rollout, meta_step=self.meta_step)
         self.meta_step += 1
         return reward

@@ -22,8 +22,13 @@ def frame(value: int) -> np.ndarray:
     return np.full(FRAME, value % 256, np.uint8)
 
 
+def state(value: int) -> np.ndarray:
+    return np.array([value, -value], np.float32)
+
+
 def fill(replay: ReplayBuffer, metas: list[tuple[int, int, list[int]]], first_meta: int = 0) -> dict:
-    """Store meta-episodes (task id, meta id, rollout lengths); every frame/reward/action value is unique.
+    """Store meta-episodes (task id, meta id, rollout lengths); every frame/reward/action value is unique, and a
+    replay with state_dim 2 gets state (v, −v) with frame v.
 
     Returns {(meta id, meta step): (reward, frame value of obs_t)} for checking samples against.
     """
@@ -31,14 +36,15 @@ def fill(replay: ReplayBuffer, metas: list[tuple[int, int, list[int]]], first_me
     for task, meta_id, lengths in metas:
         step = 0
         for rollout, length in enumerate(lengths):
-            replay.add_first(frame(value))
+            replay.add_first(frame(value), state(value) if replay.state_dim else None)
             for _ in range(length):
                 obs_value = value
                 value += 1
                 reward = float(meta_id * 1000 + step)
                 truth[(meta_id, step)] = (reward, obs_value)
-                replay.add(np.full(2, step / 100, np.float32), reward, 1.0, frame(value), task_id=task,
-                           meta_id=meta_id, rollout=rollout, meta_step=step)
+                replay.add(np.full(2, step / 100, np.float32), reward, 1.0, frame(value),
+                           state(value) if replay.state_dim else None, task_id=task, meta_id=meta_id,
+                           rollout=rollout, meta_step=step)
                 step += 1
             value += 1
             replay.end_episode()
@@ -98,6 +104,31 @@ def test_eviction_and_load_never_leave_a_meta_episode_without_its_first_rollouts
     small = meta_replay(capacity=14, save_dir=tmp_path)
     assert small.load() == 2
     assert [small._fields["meta_id"][start] for _, start, _ in small._episodes] == [2, 2]
+
+
+def test_state_replay_gives_each_frames_env_state_to_the_belief_and_persists_it(tmp_path):
+    from srl.belief.learner import sequences
+
+    replay = meta_replay(state_dim=2, save_dir=tmp_path)
+    fill(replay, [(7, 0, [4, 3]), (2, 1, [2, 6])])
+    reloaded = meta_replay(state_dim=2, save_dir=tmp_path)
+    assert reloaded.load() == 4
+    for buffer in (replay, reloaded):
+        batch = buffer.sample_meta(2, 32, np.random.default_rng(0))
+        assert "meta_obs" not in batch  # the belief reads states: no frame stacks to gather
+        row, prefix = batch["meta_row"], batch["prefix"]
+        for i in range(32):
+            z_frame = batch["meta_z"][row[i], prefix[i]]
+            np.testing.assert_array_equal(batch["meta_state"][row[i], z_frame], state(int(batch["obs"][i, 0, 0, 0])))
+        never = lambda obs: pytest.fail("states are read as they are, not encoded")  # noqa: E731
+        seq, mask = sequences({k: torch.from_numpy(v) for k, v in batch.items()}, never)
+        value = torch.from_numpy(batch["obs"][:, 0, 0, 0]).float()
+        torch.testing.assert_close(seq.z[torch.from_numpy(row), torch.from_numpy(prefix)],
+                                   torch.stack([value, -value], 1))
+        torch.testing.assert_close(seq.z_next[torch.from_numpy(row), torch.from_numpy(prefix)],
+                                   torch.stack([value + 1, -value - 1], 1))
+    with pytest.raises(ValueError, match=r"stores the env's state with each frame: expected shape \(2,\), got None"):
+        replay.add_first(frame(0))
 
 
 def test_window_cuts_long_meta_episodes_and_keeps_indices_consistent():
@@ -290,8 +321,9 @@ def test_meta_evaluation_repeats_meta_episodes_and_forwards_the_policy_mode():
 @pytest.mark.parametrize("heads", [["belief=gru"], ["belief=gru", "belief.decoder=false"], ["belief=set"],
                                    ["belief=gmm", "belief.n_subtasks=4"], ["belief=gru", "imagine=ldm"],
                                    ["belief=gmm", "belief.n_subtasks=4", "imagine=sdvt"],
-                                   ["agent=drm", "belief=gru", "agent.dormant_every=2"]],
-                         ids=["gru", "rl2", "set", "gmm", "gru-ldm", "gmm-sdvt", "drm-gru"])
+                                   ["agent=drm", "belief=gru", "agent.dormant_every=2"],
+                                   ["belief=gru", "imagine=ldm", "imagine.collect=0.5", "belief.input=state"]],
+                         ids=["gru", "rl2", "set", "gmm", "gru-ldm", "gmm-sdvt", "drm-gru", "gru-ldm-state"])
 def test_each_head_trains_and_evaluates_per_rollout(tmp_path, heads):
     run_dir = tmp_path / "run"
     result = run(str(ROOT / "train.py"), *TINY, *heads, f"hydra.run.dir={run_dir}", cwd=tmp_path)
@@ -373,6 +405,9 @@ def test_collection_in_imaginary_tasks_logs_flags_and_stores_decoder_rewards(tmp
     (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "imagine=ldm", "imagine.collect=1"], "imagine.collect"),
     (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "imagine=ldm", "imagine.fraction=0"], "no imaginary data"),
     (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "meta.window=4", "meta.burn_in=2"], "meta.window"),
+    (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "belief.input=pixels"], "must be latent or state"),
+    (["meta.rollouts=2", "task=metaworld/ml1-reach", "belief=gru", "belief.input=state"],
+     "task metaworld/ml1-reach has no low-dimensional state (suites with one: gridworld, dmc)"),
 ])
 def test_bad_meta_configs_fail_at_start_and_write_nothing(tmp_path, args, message):
     result = run(str(ROOT / "train.py"), *args, f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path)

@@ -12,6 +12,7 @@ from srl.belief.decoder import RewardDecoder
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
 import imaginary_reward_maps as maps  # noqa: E402
+import ldm_mixture_probe as probe  # noqa: E402
 
 from test_meta import TINY, run  # noqa: E402
 
@@ -68,3 +69,24 @@ def test_script_reports_a_trained_run_and_refuses_one_without_a_decoder_or_check
     assert not (rl2 / "reward_maps.json").exists()
     result = run(script, str(tmp_path / "elsewhere"), cwd=tmp_path)
     assert result.returncode != 0 and "elsewhere/checkpoint.pt does not exist" in result.stderr
+
+    # The probe reads any gridworld run's cell latents (TINY's feature_dim 8) and takes its grid size.
+    script = str(ROOT / "scripts" / "ldm_mixture_probe.py")
+    result = run(script, "--state", str(rl2), "--size", "7", "--steps", "20", "--mixtures", "10", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    summary = json.loads(result.stdout)
+    assert summary["size"] == 5 and summary["mixtures"] == 10 and sum(summary["mixture_peak_rings"].values()) == 10
+    result = run(script, "--state", "pixels", cwd=tmp_path)
+    assert result.returncode != 0 and "unknown state 'pixels': expected coords, onehot or a run directory" \
+        in result.stderr
+
+
+def test_probe_mixtures_reach_the_test_ring_with_coordinates_and_never_with_one_hot_states():
+    # LDM's mechanism in isolation: beliefs that are a smooth function of the goal's coordinates mix into goals
+    # between the sources; one-hot cells have no "between", so every mixture peaks on a training ring.
+    coords, onehot = (probe.probe(probe.cell_states(kind, 5), 5, steps=1500, mixtures=100, beta=1.0, kl=0.01,
+                                  p_drop=0.7, seed=0) for kind in ("coords", "onehot"))
+    assert coords["real_peak_on_goal"] >= 0.9 and onehot["real_peak_on_goal"] >= 0.9  # both fit the real goals
+    assert coords["mixture_peak_on_test_rings"] >= 0.1
+    assert onehot["mixture_peak_on_test_rings"] <= 0.02
+    assert coords["test_ring_mean_reward_mixture"] > coords["test_ring_mean_reward_real"]

@@ -59,6 +59,23 @@ def test_gridworld_set_task_reward_exactly_at_goal():
         assert (r == 1.0) == (env.unwrapped.pos == goal)
 
 
+def test_low_dim_states_are_the_grid_position_and_the_physics_state():
+    env = small("gridworld/5")
+    env.reset(seed=0)
+    for move in ("right", "right", "down", "stay"):
+        act(env, move)
+    np.testing.assert_array_equal(env.unwrapped.state(), np.array([1, 2], np.float32) / 4)  # (row, col) / (N − 1)
+    assert env.unwrapped.state().dtype == np.float32
+    env.close()
+    env = small("dmc/cheetah_vel", frame_stack=1)
+    env.reset(seed=0)
+    env.step(np.full(6, 0.5, np.float32))
+    physics = env.unwrapped._env.physics
+    want = np.concatenate([physics.data.qpos, physics.data.qvel, physics.data.act]).astype(np.float32)
+    np.testing.assert_array_equal(env.unwrapped.state(), want)
+    env.close()
+
+
 def test_gridworld_set_task_next_reset_and_kept_across_resets():
     env = small("gridworld/5")
     env.unwrapped.set_task({"goal": (1, 2)})

@@ -13,6 +13,7 @@ p_drop: null
 kl_weight: 0.1        # KL(q(z|h,y) || p(z|y))
 n_prefixes: 16
 lr: 0.001
+input: latent      # or state: the env's low-dim state (gridworld, dmc) instead of z
 n_subtasks: 10        # K; SDVT: the number of training tasks
 gumbel_tau: 1.0
 cat_coef: 1.0         # KL(q(y|h) || uniform)

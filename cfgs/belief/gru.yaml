@@ -13,3 +13,4 @@ p_drop: null      # null = 0.7 on gridworld, else 0.5 (LDM)
 kl_weight: 0.1    # KL(q_t || q_{t-1})
 n_prefixes: 16
 lr: 0.001
+input: latent      # or state: the env's low-dim state (gridworld, dmc) instead of z

@@ -12,3 +12,4 @@ p_drop: null
 kl_weight: 0.1    # PEARL's kl_lambda: KL(q || N(0, I))
 n_prefixes: 16
 lr: 0.001
+input: latent      # or state: the env's low-dim state (gridworld, dmc) instead of z

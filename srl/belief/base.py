@@ -31,6 +31,9 @@ class BeliefConfig:
     kl_weight: float = 0.1
     n_prefixes: int = 16  # prefixes drawn (with replacement) per meta-episode for the ELBO
     lr: float = 1e-3
+    # What the head and decoder read of each step: `latent`, the agent's z; `state`, the env's low-dimensional
+    # state (srl.envs.STATE_SUITES), as LDM's gridworld gives its decoder the grid position. The policy reads pixels.
+    input: str = "latent"
 
     def __post_init__(self) -> None:
         for key in ("dim", "hidden_dim", "embed_dim", "decoder_hidden", "n_prefixes"):
@@ -38,6 +41,7 @@ class BeliefConfig:
         _check(self.p_drop is None or 0.0 <= self.p_drop < 1.0, "belief.p_drop", self.p_drop, "null or in [0, 1)")
         _check(self.kl_weight >= 0, "belief.kl_weight", self.kl_weight, "zero or positive")
         _check(self.lr > 0, "belief.lr", self.lr, "positive")
+        _check(self.input in ("latent", "state"), "belief.input", self.input, "latent or state")
 
 
 @dataclass

@@ -152,17 +152,21 @@ class BeliefLearner(nn.Module):
         pick = distinct_tasks(batch["meta_task"], n)
         if pick is None:
             return None
-        keys = ("meta_obs", "meta_z", "meta_action", "meta_reward", "meta_mask")
-        seq, mask = sequences({k: batch[k][pick] for k in keys}, encode)
+        keys = ("meta_obs", "meta_state", "meta_z", "meta_action", "meta_reward", "meta_mask")
+        seq, mask = sequences({k: batch[k][pick] for k in keys if k in batch}, encode)
         return self.imaginer.task(Transitions(*(x.unsqueeze(0) for x in (seq.z, seq.action, seq.reward,
                                                                         seq.z_next))), mask.unsqueeze(0))
 
 
 def sequences(batch: dict[str, Tensor], encode: Callable[[Tensor], Tensor]) -> tuple[Transitions, Tensor]:
-    """The transition sequences (M, W, ·) and mask (M, W) of a meta batch, its frames encoded by `encode`."""
-    obs = batch["meta_obs"]  # (M, F, k*C, H, W)
-    num_meta, num_frames = obs.shape[:2]
-    latent = encode(obs.flatten(0, 1)).unflatten(0, (num_meta, num_frames))  # (M, F, D)
+    """The transition sequences (M, W, ·) and mask (M, W) of a meta batch: its frames encoded by `encode`, or
+    its env states (meta_state, belief.input=state) as they are."""
+    if "meta_state" in batch:
+        latent = batch["meta_state"]  # (M, F, S)
+    else:
+        obs = batch["meta_obs"]  # (M, F, k*C, H, W)
+        latent = encode(obs.flatten(0, 1)).unflatten(0, obs.shape[:2])  # (M, F, D)
+    num_meta = latent.shape[0]
     index = batch["meta_z"].long()  # (M, W)
     meta = torch.arange(num_meta, device=index.device)
     seq = Transitions(z=_rows(latent, meta, index), action=batch["meta_action"],

@@ -14,6 +14,10 @@ def _close_at_exit(ref: weakref.ref) -> None:
         env.close()
 
 
+# Suites whose envs implement PixelEnv.state() (checked at start, before an env is built).
+STATE_SUITES = ("gridworld", "dmc")
+
+
 class PixelEnv(gym.Env):
     """Pixel observations (3, H, W) uint8, actions float32 in [-1, 1], a time limit in simulator steps.
 
@@ -74,6 +78,15 @@ class PixelEnv(gym.Env):
         name = getattr(self, "task_name", None) or type(self).__name__
         raise ValueError(f"task {name} has no task parameters; meta-RL families are gridworld/<N>, dmc/cheetah_vel, "
                          "dmc/reacher_goal, metaworld/ml1-<task>, metaworld/ml10")
+
+    def state(self) -> np.ndarray:
+        """The simulator's low-dimensional state, float32 (S,): what a belief with belief.input=state reads.
+
+        Only the suites in STATE_SUITES override this; every other task raises ValueError.
+        """
+        name = getattr(self, "task_name", None) or type(self).__name__
+        raise ValueError(f"task {name} has no low-dimensional state for belief.input=state; suites with one: "
+                         f"{', '.join(STATE_SUITES)}. Use belief.input=latent (the default).")
 
     def render(self) -> np.ndarray:
         return self._render()

@@ -57,6 +57,10 @@ class DMCEnv(PixelEnv):
         discount = float(step.discount) if step.discount is not None else 1.0
         return float(step.reward or 0.0), step.last() and discount == 0.0, False, discount
 
+    def state(self) -> np.ndarray:
+        """MuJoCo's (qpos, qvel, act): the physics state, which holds no task parameter of the meta-RL families."""
+        return self._env.physics.get_state().astype(np.float32)
+
     def _render(self) -> np.ndarray:
         self._renderer.update_scene(self._env.physics.data.ptr, camera=self._camera)
         return self._renderer.render(out=self._buffer)

@@ -98,6 +98,10 @@ class GridWorld(PixelEnv):
         reward = 1.0 if at_goal else -self.step_penalty
         return reward, at_goal and self.terminate_on_goal, at_goal, 1.0
 
+    def state(self) -> np.ndarray:
+        """The agent's (row, col) / (size − 1): LDM's gridworld state. The goal is not in it."""
+        return np.array(self.pos, np.float32) / (self.size - 1)
+
     def _render(self) -> np.ndarray:
         # Only the agent square changes: restore the background under the old one, draw the new one.
         if self._drawn != self.pos:
