@@ -20,6 +20,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -92,6 +93,31 @@ def final_belief(env, agent, task, rollouts: int, step: int) -> torch.Tensor:
     return learner.head.belief(state)[0][0]
 
 
+def load_run(run_dir: Path, refuse: Callable[[Any], str | None], seed: int = 0) -> tuple[dict, Any, Any, Any]:
+    """(checkpoint payload, config, env, agent) of RUN_DIR/checkpoint.pt on the CPU. Exits with the checkpoint's
+    problem when it is missing or corrupt, or with refuse(config) when that names one (before building anything)."""
+    from srl.checkpoint import CheckpointError, load_checkpoint
+    from srl.config import config_from_yaml
+    from srl.envs import make_env
+    from srl.trainer import belief_state_dim, check_compatible, load_agent_state, make_agent
+
+    path = run_dir / "checkpoint.pt"
+    try:
+        payload = load_checkpoint(path)
+        cfg = config_from_yaml(payload["config"])
+    except (CheckpointError, ValueError, KeyError) as e:
+        sys.exit(str(e))
+    problem = refuse(cfg)
+    if problem:
+        sys.exit(f"{path}: {problem}")
+    cfg.device = "cpu"
+    env = make_env(cfg.task, cfg.render, seed)
+    check_compatible(payload, env.observation_space.shape, env.action_space.shape[0], path)
+    agent = make_agent(cfg, env.observation_space.shape, env.action_space.shape[0], belief_state_dim(cfg, env))
+    load_agent_state(agent, payload, payload["config"], path)
+    return payload, cfg, env, agent
+
+
 def plot(path: Path, real: np.ndarray, mixed: np.ndarray, goals: list[np.ndarray], size: int,
          columns: int = 8) -> None:
     """The first `columns` real maps (top) and mixture maps (bottom) on one colour scale; o: the (source) goals,
@@ -125,28 +151,17 @@ def main() -> int:
     args = parser.parse_args()
 
     from srl.belief.ldm import ldm_weights
-    from srl.checkpoint import CheckpointError, load_checkpoint
-    from srl.config import config_from_yaml
-    from srl.envs import make_env
     from srl.tasks import chebyshev_ring, make_family
-    from srl.trainer import belief_state_dim, check_compatible, load_agent_state, make_agent
 
-    path = args.run_dir / "checkpoint.pt"
-    try:
-        payload = load_checkpoint(path)
-        cfg = config_from_yaml(payload["config"])
-    except (CheckpointError, ValueError, KeyError) as e:
-        sys.exit(str(e))
-    if not cfg.task.name.startswith("gridworld/") or not cfg.is_meta or cfg.belief.name == "none" \
-            or not cfg.belief.decoder:
-        sys.exit(f"{path}: reward maps need a gridworld meta-RL run with a belief decoder, this one is "
-                 f"task={cfg.task.name} belief={cfg.belief.name} decoder={getattr(cfg.belief, 'decoder', None)}")
-    cfg.device = "cpu"
+    def refuse(cfg) -> str | None:
+        if cfg.task.name.startswith("gridworld/") and cfg.is_meta and cfg.belief.name != "none" and cfg.belief.decoder:
+            return None
+        return (f"reward maps need a gridworld meta-RL run with a belief decoder, this one is task={cfg.task.name} "
+                f"belief={cfg.belief.name} decoder={getattr(cfg.belief, 'decoder', None)}")
+
     torch.manual_seed(args.seed)
-    env = make_env(cfg.task, cfg.render, args.seed)
-    check_compatible(payload, env.observation_space.shape, env.action_space.shape[0], path)
-    agent = make_agent(cfg, env.observation_space.shape, env.action_space.shape[0], belief_state_dim(cfg, env))
-    load_agent_state(agent, payload, payload["config"], path)
+    path = args.run_dir / "checkpoint.pt"
+    payload, cfg, env, agent = load_run(args.run_dir, refuse, args.seed)
     family, size = make_family(cfg.task.name, cfg.seed), int(cfg.task.name.split("/")[1])
 
     z_cells = cell_latents(env, agent, size, cfg.task.frame_stack)  # (C, D)

@@ -41,23 +41,11 @@ def cell_states(kind: str, size: int) -> Tensor:
 
 def run_latents(run_dir: Path) -> tuple[Tensor, int]:
     """What a gridworld run's belief reads (size², D) of the agent standing on each cell, and the grid size."""
-    from srl.checkpoint import CheckpointError, load_checkpoint
-    from srl.config import config_from_yaml
-    from srl.envs import make_env
-    from srl.trainer import belief_state_dim, load_agent_state, make_agent
 
-    path = run_dir / "checkpoint.pt"
-    try:
-        payload = load_checkpoint(path)
-        cfg = config_from_yaml(payload["config"])
-    except (CheckpointError, ValueError, KeyError) as e:
-        sys.exit(str(e))
-    if not cfg.task.name.startswith("gridworld/"):
-        sys.exit(f"{path}: the probe needs a gridworld run, this one is task={cfg.task.name}")
-    cfg.device = "cpu"
-    env = make_env(cfg.task, cfg.render, 0)
-    agent = make_agent(cfg, env.observation_space.shape, env.action_space.shape[0], belief_state_dim(cfg, env))
-    load_agent_state(agent, payload, payload["config"], path)
+    def refuse(cfg) -> str | None:
+        return None if cfg.task.name.startswith("gridworld/") else f"the probe needs a gridworld run: {cfg.task.name}"
+
+    _, cfg, env, agent = maps.load_run(run_dir, refuse)
     size = int(cfg.task.name.split("/")[1])
     latents = maps.cell_latents(env, agent, size, cfg.task.frame_stack)
     env.close()

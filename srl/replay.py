@@ -289,7 +289,8 @@ class ReplayBuffer:
         (unless it starts at step 0) and at least nstep before its end (unless it ends the meta-episode).
         Keys besides sample()'s (W = longest window, F = its frames, L + number of rollouts in it):
           meta_obs (M, F, k*C, H, W) uint8 stacked obs of every frame (with state_dim: meta_state (M, F, S) the
-          env's state instead); meta_z (M, W) frame of z_t (z_{t+1} is the next frame); meta_action (M, W, A); meta_reward (M, W); meta_mask (M, W); meta_task (M,);
+          env's state instead); meta_z (M, W) frame of z_t (z_{t+1} is the next frame); meta_action (M, W, A);
+          meta_reward (M, W); meta_mask (M, W); meta_task (M,);
           meta_row (B,) which meta-episode; prefix (B,) transitions before it in its window (belief index) and
           next_prefix (B,) the same for next_obs; nstep_index, nstep_weight (B, n): reward = Σ_i weight_i ·
           meta_reward[meta_row, nstep_index_i] (the n-step sum, for relabelled rewards).

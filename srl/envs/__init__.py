@@ -7,13 +7,13 @@ import importlib
 import gymnasium as gym
 
 from srl.config import RenderConfig, TaskConfig
-from srl.envs.registry import SUITES, UnknownTaskError, canonical, close_matches, task_names, task_preset
 from srl.envs.base import STATE_SUITES
+from srl.envs.registry import SUITES, UnknownTaskError, canonical, close_matches, task_names, task_preset
 from srl.envs.rendering import RenderBackendError, setup_gl
 from srl.envs.wrappers import FrameStack
 
-__all__ = ["make_env", "STATE_SUITES", "task_names", "task_preset", "close_matches", "UnknownTaskError", "RenderBackendError",
-           "setup_gl", "FrameStack"]
+__all__ = ["make_env", "STATE_SUITES", "task_names", "task_preset", "close_matches", "UnknownTaskError",
+           "RenderBackendError", "setup_gl", "FrameStack"]
 
 
 def make_env(task: TaskConfig, render: RenderConfig, seed: int) -> gym.Env:
