@@ -119,7 +119,8 @@ def test_state_replay_gives_each_frames_env_state_to_the_belief_and_persists_it(
         row, prefix = batch["meta_row"], batch["prefix"]
         for i in range(32):
             z_frame = batch["meta_z"][row[i], prefix[i]]
-            np.testing.assert_array_equal(batch["meta_state"][row[i], z_frame], state(int(batch["obs"][i, 0, 0, 0])))
+            want = state(int(batch["obs"][i, 0, 0, 0]))  # the frame value of obs_t
+            np.testing.assert_array_equal(batch["meta_state"][row[i], z_frame], want)
         never = lambda obs: pytest.fail("states are read as they are, not encoded")  # noqa: E731
         seq, mask = sequences({k: torch.from_numpy(v) for k, v in batch.items()}, never)
         value = torch.from_numpy(batch["obs"][:, 0, 0, 0]).float()
