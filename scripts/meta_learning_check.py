@@ -15,9 +15,10 @@ from (σ 0.1 draws) does not, so last it evaluates each final checkpoint with `e
 (`--sample-repeats` seeded meta-episodes per task) and prints the same statistics of that last-rollout test return.
 The setting is deliberately small (gridworld/5 at 32x32 pixels, 3 rollouts of 20 steps, small networks) so the
 whole check (5 seeds) fits about 70 minutes on 2 cores; extra arguments are train.py overrides applied to every
-run. The reward is VariBAD's (task.reward_mode=varibad: −0.1 per step, 1 per step on the goal, no early end), so a
-return counts how soon the goal is found and returned to; a memoryless agent cannot stay on a goal it cannot see,
-and its best is one fixed path.
+run (e.g. belief.input=state: the belief reads the grid position, not the pixel latent; about 5 minutes per belief
+run instead of 11). The reward is VariBAD's (task.reward_mode=varibad: −0.1 per step, 1 per step on the goal, no
+early end), so a return counts how soon the goal is found and returned to; a memoryless agent cannot stay on a goal
+it cannot see, and its best is one fixed path.
 """
 from __future__ import annotations
 
