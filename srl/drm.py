@@ -10,7 +10,7 @@ from torch import Tensor, nn
 
 from srl.agent import DrQV2Agent
 from srl.config import DrMConfig, DynamicsConfig, TaskConfig
-from srl.nets import mlp, orthogonal_init, trunk, with_context
+from srl.nets import MLP, orthogonal_init, trunk, with_context
 
 
 def sigmoid(x: float) -> float:
@@ -70,7 +70,7 @@ class ValueNetwork(nn.Module):
     def __init__(self, repr_dim: int, feature_dim: int, hidden_dim: int, context_dim: int = 0):
         super().__init__()
         self.trunk = trunk(repr_dim, feature_dim)
-        self.head = mlp(feature_dim + context_dim, hidden_dim, 1)
+        self.head = MLP(feature_dim + context_dim, hidden_dim, 1)
         self.apply(orthogonal_init)
 
     def forward(self, h: Tensor, context: Tensor | None = None) -> Tensor:
@@ -146,7 +146,7 @@ class DrMAgent(DrQV2Agent):
         with torch.no_grad(), self.autocast():
             target = torch.min(*self.critic_target(h, action, context))
         with self.autocast():
-            value = self.value(h, context).float()
+            value = self.value(h, context)
         value_loss = expectile_loss(value, target, cfg.expectile)
         self._step(value_loss, [self.value_opt], list(self.value.parameters()))
 

@@ -105,10 +105,25 @@ def trunk(repr_dim: int, feature_dim: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(repr_dim, feature_dim), nn.LayerNorm(feature_dim), nn.Tanh())
 
 
-def mlp(in_dim: int, hidden_dim: int, out_dim: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.ReLU(inplace=True),
+class MLP(nn.Sequential):
+    """Two hidden ReLU layers; the output layer runs in fp32, also under bf16 autocast.
+
+    Q, V and the policy mean are its outputs. In bf16 (8 significant bits) Q values near 5 lie on a grid of 0.03,
+    a third of a −0.1 step reward, and TD learning reads differences of that size. The hidden layers, nearly all
+    of the FLOPs, stay under autocast: all of it in fp32 made a bf16 update 1.12× slower, this 1.02×.
+    """
+
+    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int):
+        super().__init__(nn.Linear(in_dim, hidden_dim), nn.ReLU(inplace=True),
                          nn.Linear(hidden_dim, hidden_dim), nn.ReLU(inplace=True),
                          nn.Linear(hidden_dim, out_dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        *hidden, output = self
+        for layer in hidden:
+            x = layer(x)
+        with torch.autocast(x.device.type, enabled=False):
+            return output(x.float())
 
 
 class TruncatedNormal(torch.distributions.Normal):
@@ -136,11 +151,11 @@ class Actor(nn.Module):
     def __init__(self, repr_dim: int, action_dim: int, feature_dim: int, hidden_dim: int, context_dim: int = 0):
         super().__init__()
         self.trunk = trunk(repr_dim, feature_dim)
-        self.policy = mlp(feature_dim + context_dim, hidden_dim, action_dim)
+        self.policy = MLP(feature_dim + context_dim, hidden_dim, action_dim)
         self.apply(orthogonal_init)
 
     def forward(self, h: Tensor, std: float, context: Tensor | None = None) -> TruncatedNormal:
-        mu = torch.tanh(self.policy(with_context(self.trunk(h), context))).float()
+        mu = torch.tanh(self.policy(with_context(self.trunk(h), context)))
         return TruncatedNormal(mu, torch.full_like(mu, std))
 
 
@@ -150,13 +165,13 @@ class Critic(nn.Module):
     def __init__(self, repr_dim: int, action_dim: int, feature_dim: int, hidden_dim: int, context_dim: int = 0):
         super().__init__()
         self.trunk = trunk(repr_dim, feature_dim)
-        self.q1 = mlp(feature_dim + context_dim + action_dim, hidden_dim, 1)
-        self.q2 = mlp(feature_dim + context_dim + action_dim, hidden_dim, 1)
+        self.q1 = MLP(feature_dim + context_dim + action_dim, hidden_dim, 1)
+        self.q2 = MLP(feature_dim + context_dim + action_dim, hidden_dim, 1)
         self.apply(orthogonal_init)
 
     def heads(self, z: Tensor, action: Tensor, context: Tensor | None = None) -> tuple[Tensor, Tensor]:
         za = torch.cat([with_context(z, context), action.to(z.dtype)], dim=-1)
-        return self.q1(za).float(), self.q2(za).float()
+        return self.q1(za), self.q2(za)
 
     def forward(self, h: Tensor, action: Tensor, context: Tensor | None = None) -> tuple[Tensor, Tensor]:
         return self.heads(self.trunk(h), action, context)

@@ -3,7 +3,9 @@
 Stated tolerance for bf16 (8-bit mantissa, fp32 master weights, losses and targets): from the same weights and
 the same batch, the critic and actor losses and the bootstrap target agree with fp32 within 1% relative error,
 and the gradients of every network (encoder, critic, actor), flattened, have cosine similarity >= 0.99 and
-norms within 10%. Measured at initialisation: losses within 0.05%, cosines >= 0.996, norms within 2%.
+norms within 10%, with Q values near 0 (initialisation) and near 20 (a trained critic). Measured: losses within
+0.25%, cosines >= 0.996, norms within 2%, at either scale. With the heads' output layers in bf16 too, Q near 20
+gave a 14% critic-loss error and an actor-gradient cosine of 0.93 (norm 1.34).
 """
 import copy
 
@@ -15,7 +17,7 @@ import srl.agent as agent_module
 from srl.agent import DrQV2Agent
 from srl.config import AgentConfig, DrMConfig, DynamicsConfig, TaskConfig, TrainConfig
 from srl.losses import REGISTRY
-from srl.nets import conv_relu
+from srl.nets import Critic, conv_relu
 
 
 @pytest.mark.parametrize("stride", [1, 2])
@@ -70,11 +72,16 @@ def flat_grad(module: torch.nn.Module) -> torch.Tensor:
     return torch.cat([p.grad.flatten() for p in module.parameters()])
 
 
-def test_bf16_losses_and_gradients_match_fp32():
+@pytest.mark.parametrize("q_scale", [0.0, 20.0])
+def test_bf16_losses_and_gradients_match_fp32(q_scale):
     fp32 = agent()
+    with torch.no_grad():  # Q ≈ q_scale, and the TD target too (reward ≈ (1 − γ) q_scale)
+        for q in (fp32.critic.q1, fp32.critic.q2, fp32.critic_target.q1, fp32.critic_target.q2):
+            q[-1].bias += q_scale
     bf16 = copy.deepcopy(fp32)
     bf16.precision = "bf16"
     data = batch()
+    data["reward"] = 0.2 * data["reward"] + 0.03 * q_scale
     m32, m16 = frozen_update(fp32, data), frozen_update(bf16, data)
     for key in ("critic_loss", "actor_loss", "critic_target_q"):
         assert m16[key] == pytest.approx(m32[key], rel=0.01), key
@@ -82,6 +89,23 @@ def test_bf16_losses_and_gradients_match_fp32():
         g32, g16 = flat_grad(getattr(fp32, name)), flat_grad(getattr(bf16, name))
         assert F.cosine_similarity(g32, g16, dim=0) >= 0.99, name
         assert g16.norm() == pytest.approx(g32.norm().item(), rel=0.10), name
+
+
+def test_q_heads_output_fp32_under_bf16_autocast():
+    """Q near 20 under autocast: fp32 output layers keep it within 0.01 of fp32 (bf16 outputs were 0.06 off)."""
+    torch.manual_seed(0)
+    critic = Critic(repr_dim=16, action_dim=2, feature_dim=8, hidden_dim=64, context_dim=4)
+    with torch.no_grad():
+        for q in (critic.q1, critic.q2):
+            q[-1].bias += 20.0
+    z, action, context = torch.randn(32, 8), torch.rand(32, 2) * 2 - 1, torch.randn(32, 4)
+    with torch.no_grad():
+        want = critic.heads(z, action, context)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            got = critic.heads(z, action, context)
+    for q_got, q_want in zip(got, want):
+        assert q_got.dtype == torch.float32
+        torch.testing.assert_close(q_got, q_want, rtol=0.0, atol=0.01)
 
 
 def test_fused_adam_matches_reference_adam(monkeypatch):
