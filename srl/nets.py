@@ -110,7 +110,7 @@ class MLP(nn.Sequential):
 
     Q, V and the policy mean are its outputs. In bf16 (8 significant bits) Q values near 5 lie on a grid of 0.03,
     a third of a −0.1 step reward, and TD learning reads differences of that size. The hidden layers, nearly all
-    of the FLOPs, stay under autocast: all of it in fp32 made a bf16 update 1.12× slower, this 1.02×.
+    of a head's FLOPs, stay under autocast: whole heads in fp32 made a bf16 update 1.12× slower, this 1.02×.
     """
 
     def __init__(self, in_dim: int, hidden_dim: int, out_dim: int):
