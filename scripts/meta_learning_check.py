@@ -1,7 +1,8 @@
 """Meta-RL learning check on the pixel gridworld (CPU): does a belief beat belief=none on TEST goals, and does
 imagine=ldm help on that out-of-distribution split?
 
-    python scripts/meta_learning_check.py [--seeds 5] [--frames 12000] [--workers 2] [--out DIR] [overrides ...]
+    python scripts/meta_learning_check.py [--seeds 5] [--frames 12000] [--workers 2] [--out DIR] [--oracle]
+                                          [overrides ...]
 
 Runs already in --out are kept (re-running into a run directory resumes or skips it), and the comparison covers
 every run there, at the largest evaluation frame all of them reached (srl.compare's rule).
@@ -18,7 +19,8 @@ whole check (5 seeds) fits about 70 minutes on 2 cores; extra arguments are trai
 run (e.g. belief.input=state: the belief reads the grid position, not the pixel latent; about 5 minutes per belief
 run instead of 11). The reward is VariBAD's (task.reward_mode=varibad: −0.1 per step, 1 per step on the goal, no
 early end), so a return counts how soon the goal is found and returned to; a memoryless agent cannot stay on a goal
-it cannot see, and its best is one fixed path.
+it cannot see, and its best is one fixed path. `--oracle` adds belief=gru meta.oracle=true, trained on the train and
+test goals: the papers' oracle reference, the ceiling of what imaginary tasks could give (in the sampled table only).
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ sys.path.insert(0, str(ROOT))  # srl.compare, also when srl is not installed
 # LDM as its paper runs it: imaginary data only from meta-episodes collected in imaginary tasks (half of them).
 METHODS = {"none": ["belief=none"], "gru": ["belief=gru"],
            "gru+ldm": ["belief=gru", "imagine=ldm", "imagine.fraction=0", "imagine.collect=0.5"]}
+ORACLE = {"gru+oracle": ["belief=gru", "meta.oracle=true"]}
 COMMON = ["task=gridworld/5", "task.image_size=32", "task.reward_mode=varibad", "meta.rollouts=3", "aux=none",
           "agent.batch_size=64", "agent.hidden_dim=256", "agent.lr=3e-4", "agent.num_seed_frames=1000",
           "agent.num_expl_steps=500", "task.stddev_duration=6000", "meta.batch=8", "eval_every_frames=2000",
@@ -92,13 +95,15 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=None, help="default: runs/meta_check/<time>")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
     parser.add_argument("--sample-repeats", type=int, default=12, help="meta-episodes per task, sampled evaluation")
+    parser.add_argument("--oracle", action="store_true", help="also train gru on train + test goals (a ceiling)")
     parser.add_argument("overrides", nargs="*", help="extra train.py overrides for every run")
     args = parser.parse_args()
     out = (args.out or ROOT / "runs" / "meta_check" / time.strftime("%Y.%m.%d_%H%M%S")).resolve()
     out.mkdir(parents=True, exist_ok=True)
+    methods = {**METHODS, **(ORACLE if args.oracle else {})}
     jobs = [(out / f"{method}_s{seed}", [*COMMON, *extra, f"num_train_frames={args.frames}", f"seed={seed}",
                                          *args.overrides])
-            for seed in range(args.first_seed, args.first_seed + args.seeds) for method, extra in METHODS.items()]
+            for seed in range(args.first_seed, args.first_seed + args.seeds) for method, extra in methods.items()]
     print(f"{len(jobs)} runs of {args.frames} frames, {args.workers} at a time, in {out}", flush=True)
     failed = []
     with ThreadPoolExecutor(args.workers) as pool:
@@ -110,11 +115,14 @@ def main() -> int:
         print(f"failed runs (see their .log beside them): {', '.join(failed)}")
         return 1
     from srl.compare import compare
+    from srl.compare.runs import find_run_dirs
 
     # eval.csv's episode_reward/success_rate of a meta run are the last rollout on the test goals (srl/trainer.py).
+    # The method label is belief+imagine, which would merge an oracle run into gru: those tables leave it out.
+    real = [d for d in find_run_dirs([out]) if not d.name.startswith(tuple(ORACLE))]
     groups = ["belief", "imagine"]
-    print(compare([out], out / "compare", metric="return", normalize="raw", reps=args.reps, group_by=groups))
-    print(compare([out], out / "compare_success", metric="success", normalize="success", reps=args.reps,
+    print(compare(real, out / "compare", metric="return", normalize="raw", reps=args.reps, group_by=groups))
+    print(compare(real, out / "compare_success", metric="success", normalize="success", reps=args.reps,
                   group_by=groups))
     run_dirs = sorted(path.parent for path in out.glob("*_s*/checkpoint.pt"))  # every run, as compare() does
     with ThreadPoolExecutor(args.workers) as pool:

@@ -164,6 +164,7 @@ class MetaConfig:
     window: int = 0  # transitions of a meta-episode encoded per update; 0 = all of it
     burn_in: int = 0  # of a window that starts mid-meta-episode: steps that only warm the belief up
     eval_tasks: int = 0  # tasks per split at each evaluation (evenly spaced over the pool); 0 = all
+    oracle: bool = False  # collect on train ∪ test tasks: the papers' oracle reference, a ceiling for OOD tests
 
     def __post_init__(self) -> None:
         for key in ("rollouts", "window", "burn_in", "eval_tasks"):
@@ -229,6 +230,8 @@ class TrainConfig:
         nstep = getattr(self.agent, "nstep", 1)
         _check(self.meta.window == 0 or self.meta.window >= self.meta.burn_in + nstep, "meta.window",
                self.meta.window, f"0 or at least meta.burn_in + agent.nstep ({self.meta.burn_in + nstep})")
+        _check(not self.meta.oracle or self.meta.rollouts > 0, "meta.oracle", self.meta.oracle,
+               "false unless meta-episodes are on (meta.rollouts=N)")
         for group in ("belief", "imagine"):
             name = getattr(getattr(self, group), "name", "none")
             _check(name == "none" or self.meta.rollouts > 0, group, name,

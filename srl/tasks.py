@@ -9,11 +9,13 @@ Decisions:
 - cheetah_vel reward = −|v − v*|, v the torso's forward speed (MAML/VariBAD's form without a control cost).
 - reacher_goal keeps DMC's target radius range out: the radius is fixed, only the hidden angle varies.
 - Meta-World ML1/ML10 tasks are names and variation indices; the env builds them with metaworld.ML1/ML10(seed).
+- The pseudo-split `oracle` is train ∪ test, for the papers' oracle reference (meta.oracle). Its test tasks get
+  ids after the train ones, so replay task ids stay distinct.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -45,8 +47,12 @@ class TaskFamily:
     _pools: dict[str, list[Task]]
 
     def tasks(self, split: str) -> list[Task]:
+        """The pool of `split`: train, test, or oracle (train, then test with ids following train's)."""
+        if split == "oracle":
+            train = self._pools["train"]
+            return [*train, *(replace(task, id=len(train) + task.id) for task in self._pools["test"])]
         if split not in SPLITS:
-            raise ValueError(f"unknown split {split!r}: expected train or test")
+            raise ValueError(f"unknown split {split!r}: expected train, test or oracle")
         return self._pools[split]
 
     def sample(self, split: str, rng: np.random.Generator) -> Task:

@@ -399,7 +399,7 @@ class Trainer:
         if self.family is not None and self.rollout == 0:
             self.meta_step = 0
             rng = np.random.default_rng([self.cfg.seed, self.meta_episode])
-            self.meta_task = self.family.sample("train", rng)
+            self.meta_task = self.family.sample("oracle" if self.cfg.meta.oracle else "train", rng)
             self.env.unwrapped.set_task(self.meta_task.params)
             if belief is not None:
                 self.belief_state, self.context = belief.reset(self.agent.device)

@@ -373,6 +373,18 @@ def test_meta_run_logs_rollouts_and_resumes_with_fresh_meta_episode_ids(tmp_path
     assert len({ids[i] for i in starts}) == len(starts)  # no id given to two meta-episodes
 
 
+def test_oracle_runs_collect_on_test_tasks_too(tmp_path):
+    tiny = [a for a in TINY if not a.startswith("num_train_frames=")]
+    run_dir = tmp_path / "run"
+    result = run(str(ROOT / "train.py"), *tiny, "belief=none", "num_train_frames=400", "meta.oracle=true",
+                 f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    header, *rows = (run_dir / "train.csv").read_text().splitlines()
+    ids = {int(row.split(",")[header.split(",").index("task_id")]) for row in rows}
+    # gridworld/5 has 14 train goals (ids 0..13) and 7 test goals, which the oracle draws as ids 14..20.
+    assert max(ids) >= 14 and ids <= set(range(21)), ids
+
+
 def test_collection_in_imaginary_tasks_logs_flags_and_stores_decoder_rewards(tmp_path):
     from srl.belief.imagine import IMAGINARY_TASK
 
@@ -400,6 +412,7 @@ def test_collection_in_imaginary_tasks_logs_flags_and_stores_decoder_rewards(tmp
 
 @pytest.mark.parametrize("args, message", [
     (["belief=gru"], "meta.rollouts"),
+    (["meta.oracle=true"], "meta.oracle=True is invalid: it must be false unless meta-episodes are on"),
     (["meta.rollouts=2", "task=dmc/walker_walk"], "unknown task family"),
     (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "imagine=sdvt"], "needs belief=gmm"),
     (["meta.rollouts=2", "task=gridworld/5", "belief=set", "imagine=ldm"], "belief.decoder=true"),

@@ -87,6 +87,17 @@ def test_metaworld_benchmarks():
         make_family("metaworld/ml1-pick-plaice")
 
 
+def test_oracle_pool_is_train_then_test_with_distinct_ids():
+    family = make_family("gridworld/5")
+    train, test, oracle = family.tasks("train"), family.tasks("test"), family.tasks("oracle")
+    assert [t.id for t in oracle] == list(range(14 + 7))
+    assert [t.params for t in oracle] == [t.params for t in train + test]
+    assert [t.split for t in oracle] == ["train"] * 14 + ["test"] * 7
+    assert [t.id for t in family.tasks("test")] == list(range(7))  # the test split itself is unchanged
+    rng = np.random.default_rng(0)
+    assert {family.sample("oracle", rng).id for _ in range(200)} == set(range(21))
+
+
 def test_unknown_family_and_split():
     with pytest.raises(ValueError, match="unknown task family"):
         make_family("dmc/walker_run")
