@@ -20,7 +20,8 @@ run (e.g. belief.input=state: the belief reads the grid position, not the pixel 
 run instead of 11). The reward is VariBAD's (task.reward_mode=varibad: −0.1 per step, 1 per step on the goal, no
 early end), so a return counts how soon the goal is found and returned to; a memoryless agent cannot stay on a goal
 it cannot see, and its best is one fixed path. `--oracle` adds belief=gru meta.oracle=true, trained on the train and
-test goals: the papers' oracle reference, the ceiling of what imaginary tasks could give (in the sampled table only).
+test goals: the papers' oracle reference, the ceiling of what imaginary tasks could give (in the sampled table only;
+one more belief run per seed).
 """
 from __future__ import annotations
 
