@@ -21,7 +21,7 @@ run instead of 11). The reward is VariBAD's (task.reward_mode=varibad: −0.1 pe
 early end), so a return counts how soon the goal is found and returned to; a memoryless agent cannot stay on a goal
 it cannot see, and its best is one fixed path. `--oracle` adds belief=gru meta.oracle=true, trained on the train and
 test goals: the papers' oracle reference, the ceiling of what imaginary tasks could give (in the sampled table only;
-one more belief run per seed).
+one more belief run per seed). Every measurement made with it is in docs/meta_learning_check.md.
 """
 from __future__ import annotations
 

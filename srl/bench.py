@@ -1,5 +1,6 @@
-"""python -m srl.bench [--quick] | fidelity: update cost per (aux, precision, batch), GFLOP/s against the measured
-matmul peak, env and end-to-end frames/s, replay bytes per transition, peak RSS; or fp32 vs bf16 training returns.
+"""python -m srl.bench [--quick] [--device auto|cpu|cuda] | fidelity: update cost per (aux, precision, batch),
+GFLOP/s against the measured matmul peak, env and end-to-end frames/s, replay bytes per transition, peak RSS (and
+peak GPU memory on CUDA); or fp32 vs bf16 training returns.
 
 Each (aux, precision, batch) is timed in a fresh interpreter, so its peak RSS is its own and no configuration
 inherits another's heap. Timings on a shared machine drift: compare rows of one run, not across runs. The cost of
@@ -23,7 +24,7 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode, conv_flop_count
 
-from srl.agent import DrQV2Agent, keep_freed_memory
+from srl.agent import DrQV2Agent, keep_freed_memory, resolve_device
 from srl.config import AgentConfig, DynamicsConfig, TaskConfig
 from srl.losses import REGISTRY
 
@@ -46,14 +47,23 @@ def synthetic_batch(agent: DrQV2Agent, batch_size: int) -> dict[str, torch.Tenso
     return batch
 
 
-def matmul_peak(dtype: torch.dtype, n: int = 2048, reps: int = 8) -> float:
+def synchronize(device: torch.device) -> None:
+    """Wait for the device's queued work, so a wall-clock interval covers it (CUDA runs asynchronously)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def matmul_peak(dtype: torch.dtype, device: str = "cpu", n: int = 2048, reps: int = 8) -> float:
     """Best GFLOP/s of a square matmul in `dtype`: the ceiling the update is compared against."""
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    dev = torch.device(device)
+    a, b = torch.randn(n, n, dtype=dtype, device=dev), torch.randn(n, n, dtype=dtype, device=dev)
     a @ b
     best = float("inf")
     for _ in range(reps):
+        synchronize(dev)
         start = time.perf_counter()
         a @ b
+        synchronize(dev)
         best = min(best, time.perf_counter() - start)
     return 2 * n**3 / best / 1e9
 
@@ -68,25 +78,34 @@ _FLOP_FORMULAS = ({torch.ops.mkldnn._convolution_pointwise: _fused_conv_flops}
                   if hasattr(torch.ops.mkldnn, "_convolution_pointwise") else {})
 
 
-def time_updates(aux: str, precision: str, batch_size: int, updates: int, warmup: int,
-                 compiled: bool = False) -> dict:
-    """Seconds per update (median and interquartile range), FLOPs per update and peak RSS so far."""
+def bench_agent(aux: str, precision: str, batch_size: int, device: str) -> tuple[DrQV2Agent, dict[str, torch.Tensor]]:
+    """A fresh agent on `device` and its synthetic batch, already there (the bench times updates, not copies)."""
     torch.manual_seed(0)
     agent = DrQV2Agent(OBS_SHAPE, ACTION_DIM, AgentConfig(batch_size=batch_size), REGISTRY[aux][0](),
-                       TaskConfig(name="dmc/bench"), DynamicsConfig(), torch.device("cpu"), precision)
+                       TaskConfig(name="dmc/bench"), DynamicsConfig(), torch.device(device), precision)
+    return agent, {key: value.to(device) for key, value in synthetic_batch(agent, batch_size).items()}
+
+
+def time_updates(aux: str, precision: str, batch_size: int, updates: int, warmup: int,
+                 compiled: bool = False, device: str = "cpu") -> dict:
+    """Seconds per update (median and interquartile range), FLOPs per update, peak RSS and device memory."""
+    agent, batch = bench_agent(aux, precision, batch_size, device)
     if compiled:
         agent.compile()
-    batch = synthetic_batch(agent, batch_size)
+    dev = agent.device
     start = time.perf_counter()
     for _ in range(warmup):
         agent.update(batch, step=10**6)
+    synchronize(dev)
     warmup_s = time.perf_counter() - start
     with FlopCounterMode(display=False, custom_mapping=_FLOP_FORMULAS) as counter:
         agent.update(batch, step=10**6)
     times = []
     for _ in range(updates):
+        synchronize(dev)
         start = time.perf_counter()
         agent.update(batch, step=10**6)
+        synchronize(dev)
         times.append(time.perf_counter() - start)
     q = statistics.quantiles(times, n=4) if len(times) > 1 else [times[0]] * 3
     median = statistics.median(times)
@@ -94,25 +113,27 @@ def time_updates(aux: str, precision: str, batch_size: int, updates: int, warmup
             "median_s": median, "iqr_s": q[2] - q[0],
             "min_s": min(times), "gflop": counter.get_total_flops() / 1e9,
             "gflops": counter.get_total_flops() / median / 1e9,
-            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "peak_device_mib": torch.cuda.max_memory_allocated(dev) / 2**20 if dev.type == "cuda" else None}
 
 
-def time_interleaved(auxes: list[str], precision: str, batch_size: int, updates: int, warmup: int) -> dict:
+def time_interleaved(auxes: list[str], precision: str, batch_size: int, updates: int, warmup: int,
+                     device: str = "cpu") -> dict:
     """Per aux: the median over rounds of its update time / aux=none's in the same round (one agent each)."""
     agents = {}
     for aux in auxes:
-        torch.manual_seed(0)
-        agent = DrQV2Agent(OBS_SHAPE, ACTION_DIM, AgentConfig(batch_size=batch_size), REGISTRY[aux][0](),
-                           TaskConfig(name="dmc/bench"), DynamicsConfig(), torch.device("cpu"), precision)
-        agents[aux] = agent, synthetic_batch(agent, batch_size)
+        agents[aux] = agent, batch = bench_agent(aux, precision, batch_size, device)
         for _ in range(warmup):
-            agent.update(agents[aux][1], step=10**6)
+            agent.update(batch, step=10**6)
+    dev = torch.device(device)
     ratios: dict[str, list[float]] = {aux: [] for aux in auxes}
     for _ in range(updates):
         seconds = {}
         for aux, (agent, batch) in agents.items():
+            synchronize(dev)
             start = time.perf_counter()
             agent.update(batch, step=10**6)
+            synchronize(dev)
             seconds[aux] = time.perf_counter() - start
         for aux in auxes:
             ratios[aux].append(seconds[aux] / seconds["none"])
@@ -144,14 +165,14 @@ def _train(tmp: str, overrides: list[str]) -> list[dict]:
 
 
 def end_to_end_fps(task: str, frames: int, batch_size: int, precision: str, episode_frames: int | None = None,
-                   seed_frames: int = 1000, render_fast: bool = False) -> tuple[float, float]:
+                   seed_frames: int = 1000, render_fast: bool = False, device: str = "cpu") -> tuple[float, float]:
     """(training frames/s after the seed phase, peak RSS MiB of the training process): env + replay + updates
     at one update per 2 agent steps. episode_frames shortens episodes (fps is logged once per episode)."""
     with tempfile.TemporaryDirectory() as tmp:
         overrides = [f"task={task}", "aux=none", f"num_train_frames={seed_frames + frames}",
                      f"agent.num_seed_frames={seed_frames}", f"agent.num_expl_steps={seed_frames // 2}",
                      f"agent.batch_size={batch_size}", f"precision={precision}",
-                     f"render.fast={str(render_fast).lower()}"]
+                     f"render.fast={str(render_fast).lower()}", f"device={device}"]
         if episode_frames:
             overrides.append(f"task.episode_frames={episode_frames}")
         rows = _train(tmp, overrides)
@@ -212,7 +233,13 @@ def main() -> None:
     parser.add_argument("--e2e-frames", type=int, default=2000, help="0 skips the end-to-end run")
     parser.add_argument("--e2e-render-fast", action=argparse.BooleanOptionalAction, default=True,
                         help="render.fast for the end-to-end run")
+    parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                        help="where the updates, the matmul peak and the end-to-end runs go (auto: cuda if any)")
     args = parser.parse_args()
+    if args.device == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda: this torch build sees no CUDA device (install a CUDA build of torch, or use "
+                     "--device cpu)")
+    device = str(resolve_device(args.device))
     episode_frames, seed_frames, e2e_precisions = None, 1000, args.precision.split(",")
     if args.quick:
         args.updates, args.warmup, args.env_steps = 4, 1, 100
@@ -224,30 +251,32 @@ def main() -> None:
     from srl.replay import bytes_per_transition
 
     keep_freed_memory()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
+    where = torch.cuda.get_device_name() if device == "cuda" else f"{torch.get_num_threads()} CPU threads"
+    print(f"torch {torch.__version__}, {where}")
+    peaks = {"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)}
     print(f"matmul peak (2048², this run): fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
     compiles = {"off": [False], "on": [True], "both": [False, True]}[args.compile]
     precisions, auxes = args.precision.split(","), args.aux.split(",")
     rows = [isolated("time_updates", aux=aux, precision=precision, batch_size=args.batch, updates=args.updates,
-                     warmup=args.warmup, compiled=compiled)
+                     warmup=args.warmup, compiled=compiled, device=device)
             for precision in precisions for aux in auxes for compiled in compiles]
     # "vs none": eager, interleaved with aux=none at the same precision; "vs eager": the same row uncompiled.
     overhead = {precision: isolated("time_interleaved", auxes=["none", *(a for a in auxes if a != "none")],
                                     precision=precision, batch_size=args.batch, updates=args.updates,
-                                    warmup=args.warmup) for precision in precisions}
+                                    warmup=args.warmup, device=device) for precision in precisions}
     eager = {(r["aux"], r["precision"]): r["median_s"] for r in rows if not r["compiled"]}
     print("\n| aux | precision | batch | compile | update s (median) | IQR s | vs none | vs eager | warm-up s "
-          "| GFLOP/update | GFLOP/s | % of matmul peak | peak RSS MiB |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| GFLOP/update | GFLOP/s | % of matmul peak | peak RSS MiB | peak device MiB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     nan = float("nan")
     for r in rows:
         ratio = "–" if r["compiled"] else f"{overhead[r['precision']][r['aux']]:.2f}x"  # compiled: see vs eager
         vs_eager = r["median_s"] / eager.get((r["aux"], r["precision"]), nan)
+        device_mib = "–" if r["peak_device_mib"] is None else f"{r['peak_device_mib']:.0f}"
         print(f"| {r['aux']} | {r['precision']} | {r['batch']} | {'on' if r['compiled'] else 'off'} | "
               f"{r['median_s']:.3f} | {r['iqr_s']:.3f} | {ratio} | {vs_eager:.2f}x | {r['warmup_s']:.1f} | "
               f"{r['gflop']:.1f} | {r['gflops']:.0f} | {100 * r['gflops'] / peaks[r['precision']]:.0f}% | "
-              f"{r['peak_rss_mib']:.0f} |")
+              f"{r['peak_rss_mib']:.0f} | {device_mib} |")
     print(f"\nreplay bytes per transition (84x84 RGB, 500-step episodes): {bytes_per_transition():,.0f}")
     backend = setup_gl("auto")  # env_fps needs a concrete backend (MUJOCO_GL has no "auto")
     for fast in (False, True):
@@ -256,7 +285,7 @@ def main() -> None:
     if args.e2e_frames:
         for precision in e2e_precisions:
             fps, rss = end_to_end_fps(args.env_task, args.e2e_frames, args.batch, precision, episode_frames,
-                                      seed_frames, args.e2e_render_fast)
+                                      seed_frames, args.e2e_render_fast, device)
             print(f"end-to-end training frames/s {args.env_task} batch {args.batch} {precision} "
                   f"render.fast={str(args.e2e_render_fast).lower()}: {fps:.1f} "
                   f"(peak RSS of training runs so far {rss:.0f} MiB)")
