@@ -1,10 +1,9 @@
-"""srl.bench runs as a user runs it: the device it names, and its timing rows (values are not asserted)."""
+"""srl.bench as a user runs it: its FLOP count, a timing row (timings are not asserted), the device it names."""
 import subprocess
 import sys
 
 import pytest
 import torch
-
 from torch.utils.flop_counter import FlopCounterMode
 
 from srl import bench
