@@ -229,7 +229,8 @@ def main() -> None:
     parser.add_argument("--compile", choices=("off", "on", "both"), default="off",
                         help="time the updates with torch.compile'd actor and critic MLPs too (both: side by side)")
     parser.add_argument("--env-task", default="dmc/walker_walk")
-    parser.add_argument("--env-steps", type=int, default=300)
+    parser.add_argument("--env-steps", type=int, default=300,
+                        help="0 skips the env benchmark (a machine without MuJoCo; --env-task gridworld/7 for e2e)")
     parser.add_argument("--e2e-frames", type=int, default=2000, help="0 skips the end-to-end run")
     parser.add_argument("--e2e-render-fast", action=argparse.BooleanOptionalAction, default=True,
                         help="render.fast for the end-to-end run")
@@ -242,7 +243,7 @@ def main() -> None:
     device = str(resolve_device(args.device))
     episode_frames, seed_frames, e2e_precisions = None, 1000, args.precision.split(",")
     if args.quick:
-        args.updates, args.warmup, args.env_steps = 4, 1, 100
+        args.updates, args.warmup, args.env_steps = 4, 1, min(args.env_steps, 100)
         # Short episodes: frames/s is logged once per episode. bf16 only, the recommended precision.
         args.e2e_frames, episode_frames, seed_frames, e2e_precisions = 500, 250, 500, ["bf16"]
 
@@ -278,10 +279,11 @@ def main() -> None:
               f"{r['gflop']:.1f} | {r['gflops']:.0f} | {100 * r['gflops'] / peaks[r['precision']]:.0f}% | "
               f"{r['peak_rss_mib']:.0f} | {device_mib} |")
     print(f"\nreplay bytes per transition (84x84 RGB, 500-step episodes): {bytes_per_transition():,.0f}")
-    backend = setup_gl("auto")  # env_fps needs a concrete backend (MUJOCO_GL has no "auto")
-    for fast in (False, True):
-        fps = env_fps(args.env_task, backend, fast, args.env_steps)
-        print(f"env frames/s {args.env_task} {backend} render.fast={str(fast).lower()}: {fps:.0f}")
+    if args.env_steps:
+        backend = setup_gl("auto")  # env_fps needs a concrete backend (MUJOCO_GL has no "auto")
+        for fast in (False, True):
+            fps = env_fps(args.env_task, backend, fast, args.env_steps)
+            print(f"env frames/s {args.env_task} {backend} render.fast={str(fast).lower()}: {fps:.0f}")
     if args.e2e_frames:
         for precision in e2e_precisions:
             fps, rss = end_to_end_fps(args.env_task, args.e2e_frames, args.batch, precision, episode_frames,
