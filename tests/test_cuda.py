@@ -1,6 +1,7 @@
-"""The CUDA paths (non-fused convs, autocast on the GPU, pinned replay batches, a GPU run read back on a CPU).
+"""The CUDA paths against the CPU: plain convs, an update, each loss in both precisions, pinned replay
+batches, a GPU run read back on a CPU. test_precision.py checks bf16 and compile on the GPU too.
 
-Skipped where torch sees no CUDA device, as on CI; run them on a GPU machine with
+Skipped where torch sees no CUDA device, as on CI; on a GPU machine:
 `python -m pytest -q tests/test_cuda.py tests/test_precision.py`.
 """
 import copy
@@ -12,19 +13,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 import srl.agent as agent_module
-from srl.agent import DrQV2Agent
 from srl.bench import bench_agent
-from srl.config import AgentConfig, DynamicsConfig, TaskConfig
-from srl.losses import REGISTRY
 from srl.nets import conv_relu
 from srl.replay import ReplayBuffer, ReplayLoader
+from test_precision import agent, batch, frozen_update
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 
-CUDA = torch.device("cuda")
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -35,31 +32,6 @@ def exact_fp32():
     torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
     yield
     torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
-
-
-def make_agent(device: torch.device, stddev: float = 0.1) -> DrQV2Agent:
-    """Weights are initialised on the CPU and moved, so the same seed gives the same agent on any device."""
-    torch.manual_seed(0)
-    task = TaskConfig(name="dmc/test", stddev_init=stddev, stddev_final=stddev)
-    return DrQV2Agent((9, 84, 84), 2, AgentConfig(batch_size=16, num_expl_steps=0), REGISTRY["none"][0](), task,
-                      DynamicsConfig(), device)
-
-
-def make_batch(device: torch.device, b: int = 16, image: int = 84) -> dict:
-    g = torch.Generator().manual_seed(1)
-    data = {"obs": torch.randint(0, 256, (b, 9, image, image), generator=g, dtype=torch.uint8),
-            "next_obs": torch.randint(0, 256, (b, 9, image, image), generator=g, dtype=torch.uint8),
-            "action": torch.rand(b, 2, generator=g) * 2 - 1, "reward": torch.rand(b, 1, generator=g),
-            "discount": torch.full((b, 1), 0.97)}
-    return {key: value.to(device) for key, value in data.items()}
-
-
-def frozen_update(agent: DrQV2Agent, data: dict) -> dict[str, float]:
-    """One update at learning rate 0: the losses as metrics, the gradients on the parameters."""
-    for opt in agent.optimizers().values():
-        for group in opt.param_groups:
-            group["lr"] = 0.0
-    return agent.update(data, step=10**6, log=True)
 
 
 @pytest.mark.parametrize("stride", [1, 2])
@@ -80,8 +52,8 @@ def test_cuda_conv_relu_matches_the_fused_cpu_path(stride, exact_fp32):
 def test_fp32_update_on_cuda_matches_cpu(monkeypatch, exact_fp32):
     """Same weights and batch, augmentation off and σ = 1e-6, so the two devices' RNGs do not matter."""
     monkeypatch.setattr(agent_module, "random_shift", lambda obs: obs)
-    cpu, cuda = make_agent(torch.device("cpu"), stddev=1e-6), make_agent(CUDA, stddev=1e-6)
-    m_cpu, m_cuda = frozen_update(cpu, make_batch(torch.device("cpu"))), frozen_update(cuda, make_batch(CUDA))
+    cpu, cuda = agent(device="cpu", stddev=1e-6), agent(device="cuda", stddev=1e-6)
+    m_cpu, m_cuda = frozen_update(cpu, batch(16)), frozen_update(cuda, batch(16, device="cuda"))
     for key in ("critic_loss", "actor_loss", "critic_target_q", "critic_q"):
         assert m_cuda[key] == pytest.approx(m_cpu[key], rel=1e-4, abs=1e-6), key
     for name in ("encoder", "critic", "actor"):
@@ -92,35 +64,18 @@ def test_fp32_update_on_cuda_matches_cpu(monkeypatch, exact_fp32):
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 @pytest.mark.parametrize("aux", ["none", "srl", "dbc"])
 def test_updates_on_cuda_train_and_stay_there(aux, precision):
-    agent, data = bench_agent(aux, precision, batch_size=16, device="cuda")
-    before = {name: copy.deepcopy(module.state_dict()) for name, module in agent.modules().items()}
+    learner, data = bench_agent(aux, precision, batch_size=16, device="cuda")
+    before = {name: copy.deepcopy(module.state_dict()) for name, module in learner.modules().items()}
     for step in range(3):
-        metrics = agent.update(data, step=step, log=True)
-    assert agent.skipped_updates == 0
+        metrics = learner.update(data, step=step, log=True)
+    assert learner.skipped_updates == 0
     assert all(np.isfinite(value) for value in metrics.values())
-    for name, module in agent.modules().items():
+    for name, module in learner.modules().items():
         state = module.state_dict()
         assert all(t.device.type == "cuda" for t in state.values()), name
         if name in ("encoder", "actor", "critic"):
             assert any(not torch.equal(t, before[name][k]) for k, t in state.items()), f"{name} did not move"
-    assert agent.encoder.convs[0].weight.is_contiguous(memory_format=torch.channels_last)
-
-
-def test_bf16_on_cuda_matches_fp32_on_cuda():
-    """test_precision's tolerance (losses within 1%, gradient cosine ≥ 0.99) under CUDA autocast."""
-    fp32 = make_agent(CUDA)
-    bf16 = copy.deepcopy(fp32)
-    bf16.precision = "bf16"
-    data = make_batch(CUDA, b=32)
-    metrics = []
-    for agent in (fp32, bf16):
-        torch.manual_seed(2)  # seeds the CUDA generator too: the same shifts and policy noise
-        metrics.append(frozen_update(agent, data))
-    for key in ("critic_loss", "actor_loss", "critic_target_q"):
-        assert metrics[1][key] == pytest.approx(metrics[0][key], rel=0.01), key
-    for name in ("encoder", "critic", "actor"):
-        g32, g16 = (torch.cat([p.grad.flatten() for p in getattr(a, name).parameters()]) for a in (fp32, bf16))
-        assert F.cosine_similarity(g32, g16, dim=0) >= 0.99, name
+    assert learner.encoder.convs[0].weight.is_contiguous(memory_format=torch.channels_last)
 
 
 def test_replay_loader_gives_cuda_batches():
@@ -132,14 +87,14 @@ def test_replay_loader_gives_cuda_batches():
             replay.add(rng.uniform(-1, 1, 2).astype(np.float32), float(t), 1.0,
                        rng.integers(0, 256, (3, 8, 8), dtype=np.uint8))
         replay.end_episode()
-    loader = ReplayLoader(replay, batch_size=8, seed=0, device=CUDA, prefetch=2)
-    batch = next(iter(loader))
+    loader = ReplayLoader(replay, batch_size=8, seed=0, device="cuda", prefetch=2)
+    sampled = next(iter(loader))
     loader.close()
-    assert all(value.device.type == "cuda" for value in batch.values())
-    assert batch["obs"].shape == (8, 9, 8, 8) and batch["obs"].dtype == torch.uint8
+    assert all(value.device.type == "cuda" for value in sampled.values())
+    assert sampled["obs"].shape == (8, 9, 8, 8) and sampled["obs"].dtype == torch.uint8
 
 
-def test_a_cuda_run_resumes_and_evaluates_on_the_cpu(tmp_path):
+def test_a_cuda_run_evaluates_on_the_cpu(tmp_path):
     """train.py device=cuda (bf16, compiled), then eval.py device=cpu on its checkpoint."""
     run_dir = tmp_path / "r"
     tiny = ["task=gridworld/5", "task.image_size=32", "agent.batch_size=16", "agent.num_seed_frames=100",

@@ -43,20 +43,27 @@ def test_fused_conv_relu_skips_the_image_gradient():
     assert x.grad is None and w.grad is not None and b.grad is not None
 
 
-def agent(image: int = 84) -> DrQV2Agent:
+# The GPU variants run where torch sees CUDA (tests/test_cuda.py has the rest of the GPU checks).
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(),
+                                                                reason="needs a CUDA device"))]
+
+
+def agent(image: int = 84, device: str = "cpu", stddev: float = 0.1) -> DrQV2Agent:
+    """Weights are initialised on the CPU, then moved: the same agent on every device."""
     torch.manual_seed(0)
     cfg = AgentConfig(batch_size=32, num_expl_steps=0)
-    return DrQV2Agent((9, image, image), 2, cfg, REGISTRY["none"][0](), TaskConfig(name="dmc/test"),
-                      DynamicsConfig(), torch.device("cpu"))
+    task = TaskConfig(name="dmc/test", stddev_init=stddev, stddev_final=stddev)
+    return DrQV2Agent((9, image, image), 2, cfg, REGISTRY["none"][0](), task, DynamicsConfig(), torch.device(device))
 
 
-def batch(b: int = 32, image: int = 84) -> dict:
+def batch(b: int = 32, image: int = 84, device: str = "cpu") -> dict:
     g = torch.Generator().manual_seed(1)
-    return {"obs": torch.randint(0, 256, (b, 9, image, image), generator=g, dtype=torch.uint8),
+    data = {"obs": torch.randint(0, 256, (b, 9, image, image), generator=g, dtype=torch.uint8),
             "next_obs": torch.randint(0, 256, (b, 9, image, image), generator=g, dtype=torch.uint8),
             "action": torch.rand(b, 2, generator=g) * 2 - 1,
             "reward": torch.rand(b, 1, generator=g),
             "discount": torch.full((b, 1), 0.97)}
+    return {key: value.to(device) for key, value in data.items()}
 
 
 def frozen_update(a: DrQV2Agent, data: dict) -> dict[str, float]:
@@ -64,7 +71,7 @@ def frozen_update(a: DrQV2Agent, data: dict) -> dict[str, float]:
     for opt in a.optimizers().values():
         for group in opt.param_groups:
             group["lr"] = 0.0
-    torch.manual_seed(2)  # the same augmentation and policy noise for both precisions
+    torch.manual_seed(2)  # the same augmentation and policy noise for both precisions (CUDA's generator too)
     return a.update(data, step=10**6, log=True)
 
 
@@ -72,15 +79,16 @@ def flat_grad(module: torch.nn.Module) -> torch.Tensor:
     return torch.cat([p.grad.flatten() for p in module.parameters()])
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("q_scale", [0.0, 20.0])
-def test_bf16_losses_and_gradients_match_fp32(q_scale):
-    fp32 = agent()
+def test_bf16_losses_and_gradients_match_fp32(q_scale, device):
+    fp32 = agent(device=device)
     with torch.no_grad():  # Q ≈ q_scale, and the TD target too (reward ≈ (1 − γ) q_scale)
         for q in (fp32.critic.q1, fp32.critic.q2, fp32.critic_target.q1, fp32.critic_target.q2):
             q[-1].bias += q_scale
     bf16 = copy.deepcopy(fp32)
     bf16.precision = "bf16"
-    data = batch()
+    data = batch(device=device)
     data["reward"] = 0.2 * data["reward"] + 0.03 * q_scale
     m32, m16 = frozen_update(fp32, data), frozen_update(bf16, data)
     for key in ("critic_loss", "actor_loss", "critic_target_q"):
@@ -123,15 +131,16 @@ def test_fused_adam_matches_reference_adam(monkeypatch):
             torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
 
 
-def test_compiled_networks_match_eager():
+@pytest.mark.parametrize("device", DEVICES)
+def test_compiled_networks_match_eager(device):
     """compile=true: the same losses, gradients and state_dict keys as eager (a checkpoint loads into either)."""
-    eager = agent(image=32)
+    eager = agent(image=32, device=device)
     compiled = copy.deepcopy(eager)
     compiled.compile()
     assert compiled.critic.q1._compiled_call_impl is not None  # the option reached the networks
     for name, module in eager.modules().items():
         assert compiled.modules()[name].state_dict().keys() == module.state_dict().keys(), name
-    data = batch(8, 32)
+    data = batch(8, 32, device)
     m_eager, m_compiled = frozen_update(eager, data), frozen_update(compiled, data)
     for key in ("critic_loss", "actor_loss", "critic_target_q"):
         assert m_compiled[key] == pytest.approx(m_eager[key], rel=1e-4), key
