@@ -1,7 +1,8 @@
 """Can LDM mixtures of training-goal beliefs put an imaginary goal on the gridworld's test rings? An idealised probe.
 
-    python scripts/ldm_mixture_probe.py [--state coords|onehot|RUN_DIR] [--size 5] [--steps 3000] [--mixtures 300]
-                                        [--beta 1] [--kl 0.01] [--p-drop 0.7] [--seed 0]
+    python scripts/ldm_mixture_probe.py [--state coords|onehot|RUN_DIR] [--decoder-state coords|onehot]
+                                        [--size 5] [--steps 3000] [--mixtures 300] [--beta 1] [--kl 0.01]
+                                        [--p-drop 0.7] [--seed 0]
 
 It fits an idealised VAE to the training goals' rewards: the belief of goal g is N(μ, σ²) = enc(s_g), an MLP of the
 goal cell's state (what exact inference holds once the goal was seen), KL-regularised to N(0, I), and
@@ -11,6 +12,8 @@ scripts/imaginary_reward_maps.py does, and prints that JSON. So it tells whether
 belief mixtures interpolate goals at all, apart from what RL training makes of the belief: `coords` are (row, col)
 in [0, 1] (LDM's gridworld state), `onehot` a cell's indicator, RUN_DIR what a trained run's belief reads on each
 cell (its latents z, or its env states with belief.input=state; the run's grid size, --size is ignored).
+`--decoder-state` gives the decoder another state than enc reads (default: the same), e.g. a head that reads pixel
+latents (one-hot-like) beside a decoder that reads the grid position.
 """
 from __future__ import annotations
 
@@ -53,8 +56,9 @@ def run_latents(run_dir: Path) -> tuple[Tensor, int]:
 
 
 def probe(states: Tensor, size: int, steps: int, mixtures: int, beta: float, kl: float, p_drop: float,
-          seed: int, dim: int = 5, hidden: int = 64, batch: int = 512) -> dict:
-    """Fit enc and the decoder on the training goals of gridworld/<size>, then summarize's figures of their maps."""
+          seed: int, dim: int = 5, hidden: int = 64, batch: int = 512, decoder_states: Tensor | None = None) -> dict:
+    """Fit enc (reading `states`) and the decoder (reading `decoder_states`, default `states`) on the training goals
+    of gridworld/<size>, then summarize's figures of their maps."""
     from srl.belief.decoder import RewardDecoder
     from srl.belief.ldm import ldm_weights
     from srl.tasks import chebyshev_ring, make_family
@@ -64,7 +68,8 @@ def probe(states: Tensor, size: int, steps: int, mixtures: int, beta: float, kl:
     goal = torch.tensor([t.params["goal"][0] * size + t.params["goal"][1] for t in family.tasks("train")])
     cells = size * size
     enc = nn.Sequential(nn.Linear(states.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, 2 * dim))
-    decoder = RewardDecoder(dim, states.shape[1], 2, hidden, p_drop)
+    cell = states if decoder_states is None else decoder_states  # (size², k') what the decoder reads of a cell
+    decoder = RewardDecoder(dim, cell.shape[1], 2, hidden, p_drop)
     opt = torch.optim.Adam([*enc.parameters(), *decoder.parameters()], 1e-3)
     for _ in range(steps):
         mu, logvar = enc(states[goal]).chunk(2, -1)  # (G, d)
@@ -73,7 +78,7 @@ def probe(states: Tensor, size: int, steps: int, mixtures: int, beta: float, kl:
         c = torch.where(torch.rand(batch) < 0.2, goal[g], torch.randint(cells, (batch,)))
         b = mu[g] + (0.5 * logvar[g]).exp() * torch.randn(batch, dim)
         target = torch.where(c == goal[g], 1.0, -0.1).unsqueeze(1)
-        pred = decoder(b, states[c], torch.zeros(batch, 2), states[c])
+        pred = decoder(b, cell[c], torch.zeros(batch, 2), cell[c])
         kl_term = 0.5 * (mu.pow(2) + logvar.exp() - 1 - logvar).sum(1).mean()
         loss = (pred - target).pow(2).mean() + kl * kl_term / cells
         opt.zero_grad()
@@ -84,7 +89,7 @@ def probe(states: Tensor, size: int, steps: int, mixtures: int, beta: float, kl:
     rng = np.random.default_rng(seed)
     sources = np.stack([rng.choice(len(goal), 2, replace=False) for _ in range(mixtures)])  # (K, 2)
     mixed = torch.einsum("kn,knd->kd", ldm_weights(mixtures, 2, beta), mu[torch.as_tensor(sources)])
-    real_maps, mixed_maps = (maps.reward_maps(decoder, b, states, 2, draws=64) for b in (mu, mixed))
+    real_maps, mixed_maps = (maps.reward_maps(decoder, b, cell, 2, draws=64) for b in (mu, mixed))
     ring = np.array([chebyshev_ring(c) for c in itertools.product(range(size), range(size))])
     test = np.isin(ring, sorted(family.rings["test"]))
     return {"size": size, "beta": beta, "p_drop": p_drop, "final_loss": loss.item(),
@@ -96,6 +101,7 @@ def probe(states: Tensor, size: int, steps: int, mixtures: int, beta: float, kl:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--state", default="coords", help="coords, onehot or a gridworld run directory")
+    parser.add_argument("--decoder-state", choices=("coords", "onehot"), help="what the decoder reads (default: --state)")
     parser.add_argument("--size", type=int, default=5)
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--mixtures", type=int, default=300)
@@ -111,8 +117,10 @@ def main() -> int:
             states, size = cell_states(args.state, args.size), args.size
         except ValueError as e:
             sys.exit(str(e))
-    summary = probe(states, size, args.steps, args.mixtures, args.beta, args.kl, args.p_drop, args.seed)
-    print(json.dumps({"state": args.state, **summary}, indent=2))
+    decoder_states = cell_states(args.decoder_state, size) if args.decoder_state else None
+    summary = probe(states, size, args.steps, args.mixtures, args.beta, args.kl, args.p_drop, args.seed,
+                    decoder_states=decoder_states)
+    print(json.dumps({"state": args.state, "decoder_state": args.decoder_state or args.state, **summary}, indent=2))
     return 0
 
 

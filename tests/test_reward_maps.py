@@ -76,6 +76,13 @@ def test_script_reports_a_trained_run_and_refuses_one_without_a_decoder_or_check
     assert result.returncode == 0, result.stderr[-2000:]
     summary = json.loads(result.stdout)
     assert summary["size"] == 5 and summary["mixtures"] == 10 and sum(summary["mixture_peak_rings"].values()) == 10
+    assert summary["decoder_state"] == str(rl2)
+    # The run's latents for the head, the grid position for the decoder, on the run's grid.
+    result = run(script, "--state", str(rl2), "--decoder-state", "coords", "--steps", "20", "--mixtures", "10",
+                 cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    summary = json.loads(result.stdout)
+    assert summary["decoder_state"] == "coords" and summary["size"] == 5
     result = run(script, "--state", "pixels", cwd=tmp_path)
     assert result.returncode != 0 and "unknown state 'pixels': expected coords, onehot or a run directory" \
         in result.stderr
@@ -90,3 +97,7 @@ def test_probe_mixtures_reach_the_test_ring_with_coordinates_and_never_with_one_
     assert coords["mixture_peak_on_test_rings"] >= 0.1
     assert onehot["mixture_peak_on_test_rings"] <= 0.02
     assert coords["test_ring_mean_reward_mixture"] > coords["test_ring_mean_reward_real"]
+    # A decoder that reads other states than the beliefs' source (the same seed, so only that input differs).
+    hybrid = probe.probe(probe.cell_states("onehot", 5), 5, steps=1500, mixtures=100, beta=1.0, kl=0.01, p_drop=0.7,
+                         seed=0, decoder_states=probe.cell_states("coords", 5))
+    assert hybrid["real_peak_on_goal"] >= 0.9 and hybrid["mixture_peak_rings"] != onehot["mixture_peak_rings"]
