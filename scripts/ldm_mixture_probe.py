@@ -101,7 +101,8 @@ def probe(states: Tensor, size: int, steps: int, mixtures: int, beta: float, kl:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--state", default="coords", help="coords, onehot or a gridworld run directory")
-    parser.add_argument("--decoder-state", choices=("coords", "onehot"), help="what the decoder reads (default: --state)")
+    parser.add_argument("--decoder-state", choices=("coords", "onehot"),
+                        help="what the decoder reads (default: --state)")
     parser.add_argument("--size", type=int, default=5)
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--mixtures", type=int, default=300)
