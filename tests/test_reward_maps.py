@@ -1,6 +1,5 @@
 """scripts/imaginary_reward_maps.py: decoder reward maps of real and LDM-mixed beliefs on the gridworld."""
 import json
-import subprocess
 import sys
 from pathlib import Path
 
