@@ -1,6 +1,7 @@
-"""python -m srl.bench [--quick] [--device auto|cpu|cuda] | fidelity: update cost per (aux, precision, batch),
-GFLOP/s against the measured matmul peak, env and end-to-end frames/s, replay bytes per transition, peak RSS (and
-peak GPU memory on CUDA); or fp32 vs bf16 training returns.
+"""python -m srl.bench [--quick] [--device auto|cpu|cuda] | fidelity | convs: update cost per (aux, precision,
+batch), GFLOP/s against the measured matmul peak, env and end-to-end frames/s, replay bytes per transition, peak RSS
+(and peak GPU memory on CUDA); or fp32 vs bf16 training returns; or each encoder convolution's forward and backward
+rates, the floor they set under an update.
 
 Each (aux, precision, batch) is timed in a fresh interpreter, so its peak RSS is its own and no configuration
 inherits another's heap. Timings on a shared machine drift: compare rows of one run, not across runs. The cost of
@@ -20,6 +21,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode, conv_flop_count
@@ -27,6 +29,7 @@ from torch.utils.flop_counter import FlopCounterMode, conv_flop_count
 from srl.agent import DrQV2Agent, keep_freed_memory, resolve_device
 from srl.config import AgentConfig, DynamicsConfig, TaskConfig
 from srl.losses import REGISTRY
+from srl.nets import Encoder, conv_relu
 
 OBS_SHAPE, ACTION_DIM = (9, 84, 84), 6
 ROOT = Path(__file__).resolve().parents[1]
@@ -117,6 +120,72 @@ def time_updates(aux: str, precision: str, batch_size: int, updates: int, warmup
             "peak_device_mib": torch.cuda.max_memory_allocated(dev) / 2**20 if dev.type == "cuda" else None}
 
 
+def median_seconds(fn: Callable[[], object], reps: int, device: torch.device, warmup: int = 2) -> float:
+    """Median wall-clock seconds of fn() over `reps` calls, after `warmup` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        synchronize(device)
+        start = time.perf_counter()
+        fn()
+        synchronize(device)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def conv_layers(precision: str, batch_size: int, reps: int = 7, device: str = "cpu") -> list[dict]:
+    """Each encoder conv + ReLU at the update's batch: median seconds and FLOPs of its forward and of its backward
+    (weight and bias gradients, and the input's except for the first conv, whose input is the image)."""
+    dev = torch.device(device)
+    encoder = Encoder(OBS_SHAPE[0]).to(dev)
+    x = torch.randint(0, 256, (batch_size, *OBS_SHAPE), dtype=torch.uint8, device=dev)
+    x = x.contiguous(memory_format=torch.channels_last).to(torch.bfloat16 if precision == "bf16" else torch.float32)
+    rows = []
+    for i, conv in enumerate(encoder.convs):
+        x.requires_grad_(i > 0)
+        args = (conv.weight, conv.bias, conv.stride[0])  # fp32 parameters, cast to x's dtype as in the encoder
+
+        def forward() -> torch.Tensor:
+            with torch.no_grad():
+                return conv_relu(x, *args)
+
+        y = conv_relu(x, *args)
+        grad_y = torch.randn_like(y)
+        inputs = [conv.weight, conv.bias, *([x] if i else [])]
+
+        def backward() -> None:
+            for t in inputs:
+                t.grad = None  # assigned, not accumulated: only the backward itself is timed
+            y.backward(grad_y, inputs=inputs, retain_graph=True)
+
+        flop = 2 * y.numel() * conv.weight[0].numel()  # a multiply-add per output element and input tap
+        rows.append({"layer": i, "in": list(x.shape[1:]), "out": list(y.shape[1:]),
+                     "forward_s": median_seconds(forward, reps, dev), "backward_s": median_seconds(backward, reps, dev),
+                     "forward_flop": flop, "backward_flop": (2 if i else 1) * flop})
+        x = forward()
+    return rows
+
+
+def print_conv_layers(precisions: list[str], batch_size: int, device: str) -> None:
+    """The conv_layers table per precision, and what one update's convolutions take at those rates."""
+    print("| layer | in → out (C, H, W) | precision | forward ms | GFLOP/s | % of peak | backward ms | GFLOP/s "
+          "| % of peak |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    floors = {}
+    for precision in precisions:
+        peak = matmul_peak(torch.bfloat16 if precision == "bf16" else torch.float32, device)
+        rows = conv_layers(precision, batch_size, device=device)
+        for r in rows:
+            fwd, bwd = r["forward_flop"] / r["forward_s"] / 1e9, r["backward_flop"] / r["backward_s"] / 1e9
+            print(f"| {r['layer']} | {r['in']} → {r['out']} | {precision} | {1e3 * r['forward_s']:.1f} | {fwd:.0f} | "
+                  f"{100 * fwd / peak:.0f}% | {1e3 * r['backward_s']:.1f} | {bwd:.0f} | {100 * bwd / peak:.0f}% |")
+        # An update encodes obs (forward and backward) and next_obs (forward only).
+        floors[precision] = sum(2 * r["forward_s"] + r["backward_s"] for r in rows)
+    for precision, seconds in floors.items():
+        print(f"{precision}: one update's convolutions at these rates (batch {batch_size}): {seconds:.3f} s")
+
+
 def time_interleaved(auxes: list[str], precision: str, batch_size: int, updates: int, warmup: int,
                      device: str = "cpu") -> dict:
     """Per aux: the median over rounds of its update time / aux=none's in the same round (one agent each)."""
@@ -202,6 +271,13 @@ def fidelity(task: str, frames: int, seeds: list[int], aux: str, overrides: list
         print(f"{precision}: mean over seeds {statistics.mean(values):.3f}")
 
 
+def _device(parser: argparse.ArgumentParser, name: str) -> str:
+    if name == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda: this torch build sees no CUDA device (install a CUDA build of torch, or use "
+                     "--device cpu)")
+    return str(resolve_device(name))
+
+
 def main() -> None:
     if sys.argv[1:2] == ["fidelity"]:
         parser = argparse.ArgumentParser(prog="python -m srl.bench fidelity", description=fidelity.__doc__)
@@ -217,6 +293,16 @@ def main() -> None:
         args = parser.parse_args(sys.argv[2:])
         fidelity(args.task, args.frames, [int(s) for s in args.seeds.split(",")], args.aux, args.overrides,
                  args.last)
+        return
+
+    if sys.argv[1:2] == ["convs"]:
+        parser = argparse.ArgumentParser(prog="python -m srl.bench convs", description=conv_layers.__doc__)
+        parser.add_argument("--precision", default="fp32,bf16")
+        parser.add_argument("--batch", type=int, default=256)
+        parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+        args = parser.parse_args(sys.argv[2:])
+        keep_freed_memory()
+        print_conv_layers(args.precision.split(","), args.batch, _device(parser, args.device))
         return
 
     parser = argparse.ArgumentParser(description=__doc__)
@@ -237,10 +323,7 @@ def main() -> None:
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                         help="where the updates, the matmul peak and the end-to-end runs go (auto: cuda if any)")
     args = parser.parse_args()
-    if args.device == "cuda" and not torch.cuda.is_available():
-        parser.error("--device cuda: this torch build sees no CUDA device (install a CUDA build of torch, or use "
-                     "--device cpu)")
-    device = str(resolve_device(args.device))
+    device = _device(parser, args.device)
     episode_frames, seed_frames, e2e_precisions = None, 1000, args.precision.split(",")
     if args.quick:
         args.updates, args.warmup, args.env_steps = 4, 1, min(args.env_steps, 100)
