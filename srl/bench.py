@@ -168,7 +168,8 @@ def conv_layers(precision: str, batch_size: int, reps: int = 7, device: str = "c
 
 
 def print_conv_layers(precisions: list[str], batch_size: int, device: str) -> None:
-    """The conv_layers table per precision, and what one update's convolutions take at those rates."""
+    """The conv_layers table per precision, and what one update's convolutions take at those rates against an
+    aux=none update timed right after them (seconds apart: the machine's speed drifts over minutes)."""
     print("| layer | in → out (C, H, W) | precision | forward ms | GFLOP/s | % of peak | backward ms | GFLOP/s "
           "| % of peak |")
     print("|---|---|---|---|---|---|---|---|---|")
@@ -181,9 +182,12 @@ def print_conv_layers(precisions: list[str], batch_size: int, device: str) -> No
             print(f"| {r['layer']} | {r['in']} → {r['out']} | {precision} | {1e3 * r['forward_s']:.1f} | {fwd:.0f} | "
                   f"{100 * fwd / peak:.0f}% | {1e3 * r['backward_s']:.1f} | {bwd:.0f} | {100 * bwd / peak:.0f}% |")
         # An update encodes obs (forward and backward) and next_obs (forward only).
-        floors[precision] = sum(2 * r["forward_s"] + r["backward_s"] for r in rows)
-    for precision, seconds in floors.items():
-        print(f"{precision}: one update's convolutions at these rates (batch {batch_size}): {seconds:.3f} s")
+        floor = sum(2 * r["forward_s"] + r["backward_s"] for r in rows)
+        update = time_updates("none", precision, batch_size, updates=7, warmup=2, device=device)["median_s"]
+        floors[precision] = floor, update
+    for precision, (floor, update) in floors.items():
+        print(f"{precision}: one update's convolutions at these rates (batch {batch_size}): {floor:.3f} s, "
+              f"{100 * floor / update:.0f}% of the aux=none update timed after them ({update:.3f} s)")
 
 
 def time_interleaved(auxes: list[str], precision: str, batch_size: int, updates: int, warmup: int,

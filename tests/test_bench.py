@@ -38,6 +38,7 @@ def test_conv_layers_rows_follow_the_encoder_with_hand_computed_flops():
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.count("| bf16 |") == 4
     assert "bf16: one update's convolutions at these rates (batch 2):" in out.stdout
+    assert "of the aux=none update timed after them" in out.stdout
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a torch build without CUDA")
