@@ -373,7 +373,7 @@ def test_every_yaml_composes_and_builds(hydra_group, group, registry):
     assert {p.stem for p in (CFG_DIR / group).glob("*.yaml")} == set(registry)
     for name, (config_cls, built_cls) in registry.items():
         cfg = hydra_group(group, f"+{group}={name}")
-        assert cfg.name == name and OmegaConf.get_type(cfg) is config_cls  # the schema checks it
+        assert cfg.name == name and OmegaConf.get_type(cfg) is config_cls  # typed by its registered schema
         built = make_belief(cfg, D, A, "dmc") if group == "belief" else make_imaginer(cfg, heads()["gmm"])
         assert (built is None) if built_cls is None else (type(built) is built_cls)
     with pytest.raises(ConfigCompositionException):
