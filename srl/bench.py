@@ -89,6 +89,18 @@ def bench_agent(aux: str, precision: str, batch_size: int, device: str) -> tuple
     return agent, {key: value.to(device) for key, value in synthetic_batch(agent, batch_size).items()}
 
 
+def call_seconds(fn: Callable[[], object], reps: int, device: torch.device) -> list[float]:
+    """Wall-clock seconds of each of `reps` calls of fn(), the device's queued work included."""
+    times = []
+    for _ in range(reps):
+        synchronize(device)
+        start = time.perf_counter()
+        fn()
+        synchronize(device)
+        times.append(time.perf_counter() - start)
+    return times
+
+
 def time_updates(aux: str, precision: str, batch_size: int, updates: int, warmup: int,
                  compiled: bool = False, device: str = "cpu") -> dict:
     """Seconds per update (median and interquartile range), FLOPs per update, peak RSS and device memory."""
@@ -103,13 +115,7 @@ def time_updates(aux: str, precision: str, batch_size: int, updates: int, warmup
     warmup_s = time.perf_counter() - start
     with FlopCounterMode(display=False, custom_mapping=_FLOP_FORMULAS) as counter:
         agent.update(batch, step=10**6)
-    times = []
-    for _ in range(updates):
-        synchronize(dev)
-        start = time.perf_counter()
-        agent.update(batch, step=10**6)
-        synchronize(dev)
-        times.append(time.perf_counter() - start)
+    times = call_seconds(lambda: agent.update(batch, step=10**6), updates, dev)
     q = statistics.quantiles(times, n=4) if len(times) > 1 else [times[0]] * 3
     median = statistics.median(times)
     return {"aux": aux, "precision": precision, "batch": batch_size, "compiled": compiled, "warmup_s": warmup_s,
@@ -118,20 +124,6 @@ def time_updates(aux: str, precision: str, batch_size: int, updates: int, warmup
             "gflops": counter.get_total_flops() / median / 1e9,
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "peak_device_mib": torch.cuda.max_memory_allocated(dev) / 2**20 if dev.type == "cuda" else None}
-
-
-def median_seconds(fn: Callable[[], object], reps: int, device: torch.device, warmup: int = 2) -> float:
-    """Median wall-clock seconds of fn() over `reps` calls, after `warmup` untimed ones."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(reps):
-        synchronize(device)
-        start = time.perf_counter()
-        fn()
-        synchronize(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def conv_layers(precision: str, batch_size: int, reps: int = 7, device: str = "cpu") -> list[dict]:
@@ -159,10 +151,13 @@ def conv_layers(precision: str, batch_size: int, reps: int = 7, device: str = "c
                 t.grad = None  # assigned, not accumulated: only the backward itself is timed
             y.backward(grad_y, inputs=inputs, retain_graph=True)
 
+        seconds = {}
+        for name, fn in (("forward", forward), ("backward", backward)):
+            fn(), fn()  # warm-up: oneDNN builds its primitives on first use
+            seconds[name] = statistics.median(call_seconds(fn, reps, dev))
         flop = 2 * y.numel() * conv.weight[0].numel()  # a multiply-add per output element and input tap
-        rows.append({"layer": i, "in": list(x.shape[1:]), "out": list(y.shape[1:]),
-                     "forward_s": median_seconds(forward, reps, dev), "backward_s": median_seconds(backward, reps, dev),
-                     "forward_flop": flop, "backward_flop": (2 if i else 1) * flop})
+        rows.append({"layer": i, "in": list(x.shape[1:]), "out": list(y.shape[1:]), "forward_s": seconds["forward"],
+                     "backward_s": seconds["backward"], "forward_flop": flop, "backward_flop": (2 if i else 1) * flop})
         x = forward()
     return rows
 

@@ -42,7 +42,9 @@ def test_conv_layers_rows_follow_the_encoder_with_hand_computed_flops():
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a torch build without CUDA")
-def test_cuda_without_a_cuda_build_fails_clearly():
-    out = subprocess.run([sys.executable, "-m", "srl.bench", "--device", "cuda"], capture_output=True, text=True)
+@pytest.mark.parametrize("command", [[], ["convs"]])
+def test_cuda_without_a_cuda_build_fails_clearly(command):
+    out = subprocess.run([sys.executable, "-m", "srl.bench", *command, "--device", "cuda"], capture_output=True,
+                         text=True)
     assert out.returncode == 2
     assert "sees no CUDA device" in out.stderr and "--device cpu" in out.stderr
