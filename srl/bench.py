@@ -126,63 +126,76 @@ def time_updates(aux: str, precision: str, batch_size: int, updates: int, warmup
             "peak_device_mib": torch.cuda.max_memory_allocated(dev) / 2**20 if dev.type == "cuda" else None}
 
 
-def conv_layers(precision: str, batch_size: int, reps: int = 7, device: str = "cpu") -> list[dict]:
-    """Each encoder conv + ReLU at the update's batch: median seconds and FLOPs of its forward and of its backward
-    (weight and bias gradients, and the input's except for the first conv, whose input is the image)."""
+def _conv_calls(x: torch.Tensor, conv: torch.nn.Conv2d) -> tuple[Callable[[], torch.Tensor], Callable[[], None]]:
+    """forward() and backward() of one encoder conv + ReLU on x; backward reaches x only if x requires grad."""
+    args = (conv.weight, conv.bias, conv.stride[0])  # fp32 parameters, cast to x's dtype as in the encoder
+    y = conv_relu(x, *args)
+    grad_y = torch.randn_like(y)
+    inputs = [conv.weight, conv.bias, *([x] if x.requires_grad else [])]
+
+    def forward() -> torch.Tensor:
+        with torch.no_grad():
+            return conv_relu(x, *args)
+
+    def backward() -> None:
+        for t in inputs:
+            t.grad = None  # assigned, not accumulated: only the backward itself is timed
+        y.backward(grad_y, inputs=inputs, retain_graph=True)
+
+    return forward, backward
+
+
+def conv_layers(precision: str, batch_size: int, rounds: int = 7, device: str = "cpu") -> tuple[list[dict], float]:
+    """Each encoder conv + ReLU at the update's batch: best seconds over `rounds` and FLOPs of its forward and of
+    its backward (weight and bias gradients, and the input's except for the first conv, whose input is the image).
+    Also the share of an aux=none update that the convolutions take: each round times every layer and then one
+    update, back to back, and the median over rounds is taken (the machine's speed drifts within minutes)."""
     dev = torch.device(device)
-    encoder = Encoder(OBS_SHAPE[0]).to(dev)
-    x = torch.randint(0, 256, (batch_size, *OBS_SHAPE), dtype=torch.uint8, device=dev)
-    x = x.contiguous(memory_format=torch.channels_last).to(torch.bfloat16 if precision == "bf16" else torch.float32)
-    rows = []
-    for i, conv in enumerate(encoder.convs):
+    agent, batch = bench_agent("none", precision, batch_size, device)
+    x = batch["obs"].contiguous(memory_format=torch.channels_last)
+    x = x.to(torch.bfloat16 if precision == "bf16" else torch.float32)
+    rows, calls = [], []
+    # The layers' own copy: the update steps the agent's weights in place, which the retained graphs saved.
+    for i, conv in enumerate(Encoder(OBS_SHAPE[0]).to(dev).convs):
         x.requires_grad_(i > 0)
-        args = (conv.weight, conv.bias, conv.stride[0])  # fp32 parameters, cast to x's dtype as in the encoder
-
-        def forward() -> torch.Tensor:
-            with torch.no_grad():
-                return conv_relu(x, *args)
-
-        y = conv_relu(x, *args)
-        grad_y = torch.randn_like(y)
-        inputs = [conv.weight, conv.bias, *([x] if i else [])]
-
-        def backward() -> None:
-            for t in inputs:
-                t.grad = None  # assigned, not accumulated: only the backward itself is timed
-            y.backward(grad_y, inputs=inputs, retain_graph=True)
-
-        seconds = {}
-        for name, fn in (("forward", forward), ("backward", backward)):
-            fn(), fn()  # warm-up: oneDNN builds its primitives on first use
-            seconds[name] = statistics.median(call_seconds(fn, reps, dev))
+        forward, backward = _conv_calls(x, conv)
+        calls.append((forward, backward))
+        y = forward()
         flop = 2 * y.numel() * conv.weight[0].numel()  # a multiply-add per output element and input tap
-        rows.append({"layer": i, "in": list(x.shape[1:]), "out": list(y.shape[1:]), "forward_s": seconds["forward"],
-                     "backward_s": seconds["backward"], "forward_flop": flop, "backward_flop": (2 if i else 1) * flop})
-        x = forward()
-    return rows
+        rows.append({"layer": i, "in": list(x.shape[1:]), "out": list(y.shape[1:]), "forward_flop": flop,
+                     "backward_flop": (2 if i else 1) * flop, "forward_s": float("inf"), "backward_s": float("inf")})
+        x = y
+    update = lambda: agent.update(batch, step=10**6)  # noqa: E731
+    for fn in [update, *(f for pair in calls for f in pair)]:
+        fn(), fn()  # warm-up: oneDNN builds its primitives on first use
+    shares = []
+    for _ in range(rounds):
+        convs = 0.0
+        for row, (forward, backward) in zip(rows, calls, strict=True):
+            (fwd,), (bwd,) = call_seconds(forward, 1, dev), call_seconds(backward, 1, dev)
+            row["forward_s"], row["backward_s"] = min(row["forward_s"], fwd), min(row["backward_s"], bwd)
+            convs += 2 * fwd + bwd  # an update encodes obs (forward and backward) and next_obs (forward only)
+        shares.append(convs / call_seconds(update, 1, dev)[0])
+    return rows, statistics.median(shares)
 
 
 def print_conv_layers(precisions: list[str], batch_size: int, device: str) -> None:
-    """The conv_layers table per precision, and what one update's convolutions take at those rates against an
-    aux=none update timed right after them (seconds apart: the machine's speed drifts over minutes)."""
-    print("| layer | in → out (C, H, W) | precision | forward ms | GFLOP/s | % of peak | backward ms | GFLOP/s "
-          "| % of peak |")
+    """The conv_layers table per precision; the floor its best times set under one update, and the share."""
+    print("| layer | in → out (C, H, W) | precision | forward ms (best) | GFLOP/s | % of peak | backward ms (best) "
+          "| GFLOP/s | % of peak |")
     print("|---|---|---|---|---|---|---|---|---|")
-    floors = {}
+    summary = {}
     for precision in precisions:
         peak = matmul_peak(torch.bfloat16 if precision == "bf16" else torch.float32, device)
-        rows = conv_layers(precision, batch_size, device=device)
+        rows, share = conv_layers(precision, batch_size, device=device)
         for r in rows:
             fwd, bwd = r["forward_flop"] / r["forward_s"] / 1e9, r["backward_flop"] / r["backward_s"] / 1e9
             print(f"| {r['layer']} | {r['in']} → {r['out']} | {precision} | {1e3 * r['forward_s']:.1f} | {fwd:.0f} | "
                   f"{100 * fwd / peak:.0f}% | {1e3 * r['backward_s']:.1f} | {bwd:.0f} | {100 * bwd / peak:.0f}% |")
-        # An update encodes obs (forward and backward) and next_obs (forward only).
-        floor = sum(2 * r["forward_s"] + r["backward_s"] for r in rows)
-        update = time_updates("none", precision, batch_size, updates=7, warmup=2, device=device)["median_s"]
-        floors[precision] = floor, update
-    for precision, (floor, update) in floors.items():
-        print(f"{precision}: one update's convolutions at these rates (batch {batch_size}): {floor:.3f} s, "
-              f"{100 * floor / update:.0f}% of the aux=none update timed after them ({update:.3f} s)")
+        summary[precision] = sum(2 * r["forward_s"] + r["backward_s"] for r in rows), share
+    for precision, (floor, share) in summary.items():
+        print(f"{precision}, batch {batch_size}: one update's convolutions take {floor:.3f} s at their best and "
+              f"{100 * share:.0f}% of an aux=none update (median over rounds)")
 
 
 def time_interleaved(auxes: list[str], precision: str, batch_size: int, updates: int, warmup: int,

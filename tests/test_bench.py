@@ -26,19 +26,19 @@ def test_time_updates_row_on_cpu():
 
 
 def test_conv_layers_rows_follow_the_encoder_with_hand_computed_flops():
-    rows = bench.conv_layers("fp32", batch_size=2, reps=1)
+    rows, share = bench.conv_layers("fp32", batch_size=2, rounds=2)
     assert [(r["in"], r["out"]) for r in rows] == [([9, 84, 84], [32, 41, 41]), ([32, 41, 41], [32, 39, 39]),
                                                    ([32, 39, 39], [32, 37, 37]), ([32, 37, 37], [32, 35, 35])]
     # Forward: 2 FLOPs per multiply-add, 2 images. Backward: weight gradient, plus the input's after the image.
     assert rows[0]["forward_flop"] == 2 * 2 * 41 * 41 * 32 * 9 * 9 == rows[0]["backward_flop"]
     assert rows[3]["forward_flop"] == 2 * 2 * 35 * 35 * 32 * 32 * 9 == rows[3]["backward_flop"] // 2
-    assert all(r["forward_s"] > 0 and r["backward_s"] > 0 for r in rows)
+    assert all(r["forward_s"] > 0 and r["backward_s"] > 0 for r in rows) and share > 0
     out = subprocess.run([sys.executable, "-m", "srl.bench", "convs", "--precision", "bf16", "--batch", "2"],
                          capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.count("| bf16 |") == 4
-    assert "bf16: one update's convolutions at these rates (batch 2):" in out.stdout
-    assert "of the aux=none update timed after them" in out.stdout
+    assert "bf16, batch 2: one update's convolutions take" in out.stdout
+    assert "of an aux=none update (median over rounds)" in out.stdout
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a torch build without CUDA")
