@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import os
 import resource
@@ -165,7 +166,7 @@ def conv_layers(precision: str, batch_size: int, rounds: int = 7, device: str = 
         rows.append({"layer": i, "in": list(x.shape[1:]), "out": list(y.shape[1:]), "forward_flop": flop,
                      "backward_flop": (2 if i else 1) * flop, "forward_s": float("inf"), "backward_s": float("inf")})
         x = y
-    update = lambda: agent.update(batch, step=10**6)  # noqa: E731
+    update = functools.partial(agent.update, batch, step=10**6)
     for fn in [update, *(f for pair in calls for f in pair)]:
         fn(), fn()  # warm-up: oneDNN builds its primitives on first use
     shares = []
