@@ -193,10 +193,10 @@ def print_conv_layers(precisions: list[str], batch_size: int, device: str) -> No
             fwd, bwd = r["forward_flop"] / r["forward_s"] / 1e9, r["backward_flop"] / r["backward_s"] / 1e9
             print(f"| {r['layer']} | {r['in']} → {r['out']} | {precision} | {1e3 * r['forward_s']:.1f} | {fwd:.0f} | "
                   f"{100 * fwd / peak:.0f}% | {1e3 * r['backward_s']:.1f} | {bwd:.0f} | {100 * bwd / peak:.0f}% |")
-        summary[precision] = sum(2 * r["forward_s"] + r["backward_s"] for r in rows), share
-    for precision, (floor, share) in summary.items():
+        summary[precision] = sum(2 * r["forward_s"] + r["backward_s"] for r in rows), share, peak
+    for precision, (floor, share, peak) in summary.items():
         print(f"{precision}, batch {batch_size}: one update's convolutions take {floor:.3f} s at their best and "
-              f"{100 * share:.0f}% of an aux=none update (median over rounds)")
+              f"{100 * share:.0f}% of an aux=none update (median over rounds); matmul peak {peak:.0f} GFLOP/s")
 
 
 def time_interleaved(auxes: list[str], precision: str, batch_size: int, updates: int, warmup: int,

@@ -38,7 +38,7 @@ def test_conv_layers_rows_follow_the_encoder_with_hand_computed_flops():
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.count("| bf16 |") == 4
     assert "bf16, batch 2: one update's convolutions take" in out.stdout
-    assert "of an aux=none update (median over rounds)" in out.stdout
+    assert "of an aux=none update (median over rounds); matmul peak" in out.stdout
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a torch build without CUDA")
