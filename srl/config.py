@@ -94,11 +94,12 @@ class DrMConfig(AgentConfig):
     """DrM (Xu et al. 2024) on the DrQ-v2 backbone (SPEC §4); `agent=drm`."""
 
     name: str = "drm"
-    dormant_threshold: float = 0.025  # a unit is dormant if its mean |output| <= this × its layer's mean
+    dormant_threshold: float = 0.025  # a unit is dormant if its mean |activation| <= this × its layer's mean
     dormant_every: int = 10  # updates between dormant-ratio measurements; σ and λ use the latest one
     target_dormant_ratio: float = 0.2  # β̂: awaken threshold and centre of the σ and λ sigmoids
     dormant_temp: float = 10.0  # σ = dormant_stddev_max · sigmoid(dormant_temp · (β − β̂))
     dormant_stddev_max: float = 1.0
+    awaken_stddev_duration: int = 500_000  # agent steps of the linear σ decay that starts at the awaken step
     perturb_every: int = 100_000  # agent steps between perturbations
     perturb_rate: float = 2.0  # α = clip(1 − perturb_rate · β, min_perturb_factor, max_perturb_factor)
     min_perturb_factor: float = 0.2
@@ -106,13 +107,13 @@ class DrMConfig(AgentConfig):
     lambda_mode: str = "dormant"  # dormant: λ = target_lambda · sigmoid(−lambda_temp · (β − β̂)) | constant
     target_lambda: float = 0.6
     lambda_temp: float = 50.0
-    expectile: float = 0.9  # τ of the expectile regression of V(s) toward min Q'(s, a_buffer)
+    expectile: float = 0.9  # τ of the expectile regression of V(s) toward the online min Q(s, a_buffer)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         for key in ("dormant_threshold", "target_dormant_ratio", "expectile"):
             _check(0.0 < getattr(self, key) < 1.0, f"agent.{key}", getattr(self, key), "in (0, 1)")
-        for key in ("dormant_every", "perturb_every"):
+        for key in ("dormant_every", "perturb_every", "awaken_stddev_duration"):
             _check(getattr(self, key) > 0, f"agent.{key}", getattr(self, key), "a positive integer")
         for key in ("dormant_temp", "dormant_stddev_max", "lambda_temp"):
             _check(getattr(self, key) > 0, f"agent.{key}", getattr(self, key), "positive")

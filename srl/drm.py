@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from srl.agent import DrQV2Agent
+from srl.agent import DrQV2Agent, linear_schedule
 from srl.config import DrMConfig, DynamicsConfig, TaskConfig
 from srl.nets import MLP, orthogonal_init, trunk, with_context
 
@@ -17,16 +17,26 @@ def sigmoid(x: float) -> float:
     return 0.5 * (1.0 + math.tanh(0.5 * x))  # the tanh form cannot overflow, unlike 1 / (1 + exp(-x))
 
 
+def unit_outputs(net: nn.Module) -> list[nn.Module]:
+    """The module whose output holds each Linear's units: the ReLU right after it in a Sequential, else itself."""
+    relu_after = {}
+    for seq in net.modules():
+        if isinstance(seq, nn.Sequential):
+            relu_after.update({layer: nxt for layer, nxt in zip(seq, list(seq)[1:])
+                               if isinstance(layer, nn.Linear) and isinstance(nxt, nn.ReLU)})
+    return [relu_after.get(m, m) for m in net.modules() if isinstance(m, nn.Linear)]
+
+
 @torch.no_grad()
 def dormant_ratio(net: nn.Module, *inputs: object, threshold: float) -> float:
-    """Share of the units of `net`'s Linear layers whose mean |output| on `inputs` is <= threshold × the layer mean."""
+    """Share of the units of `net`'s Linear layers whose mean |activation| on `inputs` is <= threshold × the
+    layer mean. A unit's activation is after its ReLU: a unit that never fires is dormant (as in DrM's code)."""
     scores: list[Tensor] = []
 
     def record(_module: nn.Module, _args: tuple, out: Tensor) -> None:
-        # Reduce inside the hook: an in-place ReLU after the Linear would overwrite `out` before net() returns.
         scores.append(out.detach().float().abs().flatten(0, -2).mean(0))
 
-    hooks = [m.register_forward_hook(record) for m in net.modules() if isinstance(m, nn.Linear)]
+    hooks = [m.register_forward_hook(record) for m in unit_outputs(net)]
     try:
         net(*inputs)
     finally:
@@ -100,10 +110,13 @@ class DrMAgent(DrQV2Agent):
         return cfg.dormant_stddev_max * sigmoid(cfg.dormant_temp * (self.dormant - cfg.target_dormant_ratio))
 
     def stddev(self, step: int) -> float:
-        """σ(β) until awakened, then max(σ(β), the task's linear schedule restarted at the awaken step)."""
+        """σ(β) until awakened, then max(σ(β), a linear decay over awaken_stddev_duration from the awaken step)."""
         if self.awaken_step is None:
             return self.dormant_stddev()
-        return max(self.dormant_stddev(), super().stddev(step - self.awaken_step))
+        task = self.task
+        decay = linear_schedule(task.stddev_init, task.stddev_final, self.cfg.awaken_stddev_duration,
+                                step - self.awaken_step)
+        return max(self.dormant_stddev(), decay)
 
     def target_mix(self) -> float:
         """λ: the weight of V(s') in the bootstrap value."""
@@ -129,22 +142,23 @@ class DrMAgent(DrQV2Agent):
             self.awaken_step = step
 
     def perturb(self, alpha: float) -> None:
-        """Shrink the Linear layers of actor, critic (+ target) and V toward a fresh init; reset their Adam state."""
+        """Shrink the Linear layers of actor, critic (+ target) and V toward a fresh init; reset their Adam state
+        and the encoder's (its convolutions are kept, as in DrM's code)."""
         perturb_(self.actor, fresh_linear_init(self.actor), alpha)
         # One fresh draw for critic and target: the target stays a lagged copy (its gap to the critic scales by α).
         fresh = fresh_linear_init(self.critic)
         perturb_(self.critic, fresh, alpha)
         perturb_(self.critic_target, fresh, alpha)
         perturb_(self.value, fresh_linear_init(self.value), alpha)
-        for opt in (self.actor_opt, self.critic_opt, self.value_opt):
+        for opt in (self.encoder_opt, self.actor_opt, self.critic_opt, self.value_opt):
             opt.state.clear()
 
     def after_update(self, h: Tensor, action: Tensor, step: int, metrics: dict[str, float] | None,
                      context: Tensor | None = None) -> None:
         """Fit V, measure β every dormant_every updates (and before a perturbation), perturb when due."""
         cfg = self.cfg
-        with torch.no_grad(), self.autocast():
-            target = torch.min(*self.critic_target(h, action, context))
+        with torch.no_grad(), self.autocast():  # the online critic, as DrM's code (SPEC: min Q(s, a_buffer))
+            target = torch.min(*self.critic(h, action, context))
         with self.autocast():
             value = self.value(h, context)
         value_loss = expectile_loss(value, target, cfg.expectile)

@@ -41,6 +41,9 @@ def test_critic_target_actor_loss_and_polyak(monkeypatch):
     monkeypatch.setattr(agent_module, "random_shift", lambda x: x)  # no augmentation: exact comparison
     agent = tiny_agent()
     batch = tiny_batch()
+    with torch.no_grad():  # a target apart from the critic, so that bootstrapping from the wrong one shows
+        for p in agent.critic_target.parameters():
+            p.add_(0.1 * torch.randn_like(p))
     enc, actor, critic, target = (copy.deepcopy(m) for m in (agent.encoder, agent.actor, agent.critic,
                                                              agent.critic_target))
     with torch.no_grad():

@@ -25,7 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def tiny_agent(aux: str = "none", **overrides) -> DrMAgent:
     torch.manual_seed(0)
     cfg = DrMConfig(feature_dim=4, hidden_dim=8, batch_size=8, num_expl_steps=0, **overrides)
-    task = TaskConfig(name="dmc/test", stddev_init=1.0, stddev_final=0.1, stddev_duration=500_000, discount=0.9)
+    # The task's σ decay (100k) differs from DrM's post-awaken decay (awaken_stddev_duration, 500k).
+    task = TaskConfig(name="dmc/test", stddev_init=1.0, stddev_final=0.1, stddev_duration=100_000, discount=0.9)
     return DrMAgent((9, 16, 16), 2, cfg, REGISTRY[aux][0](), task, DynamicsConfig(), torch.device("cpu"))
 
 
@@ -45,18 +46,18 @@ def test_dormant_ratio_counts_known_dead_units():
         net[0].weight[:2] = 0.0  # units 0, 1 of layer 1 output exactly 0
         net[0].bias[:2] = 0.0
         net[0].weight[2] = 0.0
-        net[0].bias[2] = -1.0  # dead after the (in-place) ReLU, but its Linear output is not: not dormant
+        net[0].bias[2] = -1.0  # its Linear output is −1, after the ReLU 0: a unit that never fires is dormant
         net[0].bias[3:] = 1.0
         net[2].weight[0] = 0.0
         net[2].bias[0] = 0.0
         net[2].bias[1:] = 5.0  # keeps the live output units far from the threshold
     x = torch.randn(64, 5)
-    assert dormant_ratio(net, x, threshold=0.025) == pytest.approx(3 / 9)  # (2 + 1) of 6 + 3 units
+    assert dormant_ratio(net, x, threshold=0.025) == pytest.approx(4 / 9)  # (3 + 1) of 6 + 3 units
     assert all(not m._forward_hooks for m in net.modules())
     with torch.no_grad():
         net[2].weight.zero_()
         net[2].bias.zero_()
-    assert dormant_ratio(net, x, threshold=0.025) == pytest.approx(5 / 9)  # an all-zero layer is fully dormant
+    assert dormant_ratio(net, x, threshold=0.025) == pytest.approx(6 / 9)  # an all-zero layer is fully dormant
 
 
 def test_dormant_ratio_of_the_actor_uses_every_linear():
@@ -65,10 +66,12 @@ def test_dormant_ratio_of_the_actor_uses_every_linear():
     with torch.no_grad():
         agent.actor.policy[0].weight[:3] = 0.0  # 3 of 8 hidden units dead, none elsewhere by construction
         agent.actor.policy[0].bias[:3] = 0.0
-        agent.actor.trunk[0].bias += 1.0
+        agent.actor.policy[0].bias[3:] = 1.0
         agent.actor.policy[2].bias += 1.0
+        agent.actor.policy[2].bias[0] = -20.0  # never fires: dormant after its ReLU
         agent.actor.policy[4].bias += 1.0
-    assert dormant_ratio(agent.actor, h, 1.0, threshold=0.025) == pytest.approx(3 / (4 + 8 + 8 + 2))
+    # The trunk's Linear feeds a LayerNorm, not a ReLU: its units are its outputs, none near zero here.
+    assert dormant_ratio(agent.actor, h, 1.0, threshold=0.025) == pytest.approx(4 / (4 + 8 + 8 + 2))
 
 
 def test_fresh_init_and_perturbation_interpolate():
@@ -104,7 +107,7 @@ def test_agent_perturbation_and_optimizer_reset():
             want = 0.4 * old[key][name] + 0.6 * fresh[key][name] if name in fresh[key] else old[key][name]
             torch.testing.assert_close(value, want, msg=f"{key}.{name}")
     assert not agent.actor_opt.state and not agent.critic_opt.state and not agent.value_opt.state
-    assert agent.encoder_opt.state
+    assert not agent.encoder_opt.state  # reset too (DrM's code), though its convolutions are kept
     for name, value in agent.encoder.state_dict().items():
         assert torch.equal(value, encoder_before[name])
 
@@ -145,7 +148,7 @@ def test_stddev_lambda_and_perturb_factor_schedules():
     assert agent.perturb_factor() == pytest.approx(0.8)
     agent.set_dormant_ratio(0.1, step=200)
     assert agent.awaken_step == 200
-    assert agent.stddev(200) == pytest.approx(1.0)  # the task's schedule restarts at the awaken step
+    assert agent.stddev(200) == pytest.approx(1.0)  # a linear decay over 500k steps starts at the awaken step
     assert agent.stddev(200 + 250_000) == pytest.approx(0.55)  # max(0.2689, linear(1 → 0.1) halfway)
     agent.set_dormant_ratio(0.3, step=300)
     assert agent.awaken_step == 200  # awakened once for good
@@ -180,12 +183,14 @@ def test_next_value_mixes_v_and_target_q():
     torch.testing.assert_close(mixed, lam * v + (1 - lam) * q)
 
 
-def test_value_network_regresses_on_target_critic():
+def test_value_network_regresses_on_online_critic():
     agent = tiny_agent()
     batch = tiny_batch()
     h = agent.encoder(batch["obs"]).detach()
     with torch.no_grad():
-        target = torch.min(*agent.critic_target(h, batch["action"]))
+        for p in agent.critic_target.parameters():  # so that a target-critic regression would differ
+            p.add_(0.5)
+        target = torch.min(*agent.critic(h, batch["action"]))
         want = expectile_loss(agent.value(h), target, 0.9)
     before = copy.deepcopy(agent.value.state_dict())
     metrics = {}

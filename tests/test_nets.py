@@ -41,8 +41,16 @@ def test_random_shift_is_per_sample_and_bounded():
     obs = torch.randint(0, 256, (2000, 3, 20, 20), dtype=torch.uint8)
     out = random_shift(obs, pad=4)
     assert out.shape == obs.shape and out.dtype == torch.uint8
-    changed = (out != obs).flatten(1).any(1)
-    assert 1900 < changed.sum() < 2000  # offset (4, 4) is the identity, so some samples stay unchanged
+    # Recover each sample's offset: the one of the 81 integer crops of the padded image that it equals.
+    padded = F.pad(obs.float(), (4, 4, 4, 4), mode="replicate")
+    found = torch.full((2000,), -1)
+    for dy in range(9):
+        for dx in range(9):
+            match = (padded[:, :, dy:dy + 20, dx:dx + 20] == out.float()).flatten(1).all(1)
+            found[match & (found < 0)] = dy * 9 + dx
+    assert (found >= 0).all()  # every output is a crop at an offset in [0, 8]²
+    counts = torch.bincount(found, minlength=81)
+    assert counts.min() > 5 and counts.max() < 50  # each of the 81 offsets drawn, about 25 times each
 
 
 def test_encoder_folds_normalisation_into_first_conv():
