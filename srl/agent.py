@@ -202,12 +202,13 @@ class DrQV2Agent:
             loss = loss + belief.loss
             opts.append(self.belief_opt)
             params += list(self.belief.parameters())
+        if self.dynamics is not None:  # before the step: the model maps latents of one encoder, z̄_t → z̄_{t+1}
+            z_next = self._encode(seq_next_obs[:n_dynamics, 0])
         if not self._step(loss, opts, params):
             return {"skipped_updates": float(self.skipped_updates)} if log else {}
 
         if self.dynamics is not None:
             n = n_dynamics
-            z_next = self._encode(seq_next_obs[:n, 0])
             dyn_loss = self.dynamics.loss(z_bar[:n].float(), action[:n], z_next)
             self._step(dyn_loss, [self.dynamics_opt], list(self.dynamics.parameters()))
             if log:

@@ -36,7 +36,7 @@ class LatentDynamics(nn.Module):
         h = torch.matmul(x, self.w_in[members]) + self.b_in[members]  # (E', N, H)
         h = F.layer_norm(h, h.shape[-1:]) * self.ln_weight[members] + self.ln_bias[members]
         out = torch.matmul(F.relu(h), self.w_out[members]) + self.b_out[members]  # (E', N, 2D)
-        # fp32 heads even under bf16 autocast: σ near σ_min and log σ need the precision.
+        # The sigmoid and log σ in fp32 even under bf16 autocast (the matmuls stay in bf16): σ near σ_min needs it.
         mu, pre_sigma = out.float().split(self.latent_dim, dim=-1)
         sigma = self.sigma_min + (self.sigma_max - self.sigma_min) * torch.sigmoid(pre_sigma)
         return mu, sigma

@@ -65,6 +65,43 @@ def test_critic_target_actor_loss_and_polyak(monkeypatch):
         torch.testing.assert_close(p_target, 0.99 * p_old + 0.01 * p_new)
 
 
+def test_aux_loss_gets_its_context_and_weight_and_the_model_its_inputs(monkeypatch):
+    monkeypatch.setattr(agent_module, "random_shift", lambda x: x)
+    agent = tiny_agent("dbc")  # a loss with a reward term and the dynamics model
+    agent.aux_coef = 0.37
+    batch = tiny_batch()
+    g = torch.Generator().manual_seed(2)
+    batch.update(seq_action=batch["action"][:, None], seq_reward=torch.rand(8, 1, generator=g) + 5.0,
+                 seq_mask=torch.ones(8, 1),
+                 seq_next_obs=torch.randint(0, 256, (8, 1, 9, 16, 16), generator=g, dtype=torch.uint8))
+    enc, trunk = copy.deepcopy(agent.encoder), copy.deepcopy(agent.critic.trunk)
+    with torch.no_grad():  # what the encoder before this update makes of obs_t and obs_{t+1}
+        z_t, z_next = trunk(enc(batch["obs"])), trunk(enc(batch["seq_next_obs"][:, 0]))
+    seen = {}
+
+    def recording(key, fn, keep=lambda *args: args):
+        def call(*args):
+            seen.setdefault(key, keep(*args))  # the first call only: the critic + aux step comes first
+            return fn(*args)
+        return call
+
+    monkeypatch.setattr(agent.aux, "forward", recording("ctx", agent.aux.forward, lambda ctx: ctx))
+    monkeypatch.setattr(agent.dynamics, "loss", recording("dyn", agent.dynamics.loss))
+    monkeypatch.setattr(agent, "_step", recording("loss", agent._step, lambda loss, *_: loss.item()))
+    metrics = agent.update(batch, step=0, log=True)
+
+    ctx = seen["ctx"]
+    torch.testing.assert_close(ctx.reward, batch["seq_reward"])  # the one-step r_t, not the n-step sum
+    assert ctx.gamma == 0.9 and torch.equal(ctx.action, batch["action"])
+    torch.testing.assert_close(ctx.z_bar, z_t)
+    assert seen["loss"] == pytest.approx(metrics["critic_loss"] + 0.37 * metrics["aux_loss"], rel=1e-5)
+    z_in, a_in, z_out = seen["dyn"]
+    n = 2  # dynamics.batch_fraction 0.25 of 8
+    torch.testing.assert_close(z_in, z_t[:n])
+    torch.testing.assert_close(a_in, batch["action"][:n])
+    torch.testing.assert_close(z_out, z_next[:n])  # obs_{t+1} (not the n-step next_obs), same encoder as z_t
+
+
 def test_actor_does_not_train_encoder(monkeypatch):
     agent = tiny_agent()
     monkeypatch.setattr(agent, "critic_opt", torch.optim.SGD(agent.critic.parameters(), lr=0.0))

@@ -60,10 +60,10 @@ def f_var_reference(loss: nn.Module, zi: list[float], zj: list[float], mu_c: flo
     return min(max(math.log1p(math.exp(out)), 1e-4), mu_c)
 
 
-def srl_reference(loss, dyn, z, z_bar, actions, mask, perm, sigma1, horizon, mu_c, data=None) -> float:
-    """mean_i (‖z_i − z_j‖ − ε̃_ij − Σ_t γ^t m m W2)² with explicit loops over pairs and steps."""
-    z, z_bar, actions, mask = z.tolist(), z_bar.tolist(), actions.tolist(), mask.tolist()
-    total = 0.0
+def srl_targets(loss, dyn, z_bar, actions, mask, perm, sigma1, horizon, mu_c, data=None) -> list[float]:
+    """T_ij = ε̃_ij + Σ_t γ^t m m W2 of each pair (i, perm[i]), with explicit loops over pairs and steps."""
+    z_bar, actions, mask = z_bar.tolist(), actions.tolist(), mask.tolist()
+    targets = []
     for i in range(B):
         j = perm[i]
         eps = mu_c + sigma1[i] * f_var_reference(loss, z_bar[i], z_bar[j], mu_c)
@@ -76,8 +76,18 @@ def srl_reference(loss, dyn, z, z_bar, actions, mask, perm, sigma1, horizon, mu_
             w2 = math.sqrt(sum((a - b) ** 2 for a, b in zip(mi, mj)) + sum((a - b) ** 2 for a, b in zip(si, sj)))
             trans += GAMMA**t * mask[i][t - 1] * mask[j][t - 1] * w2
             li, lj = mi, mj
-        dist = math.sqrt(sum((a - b) ** 2 for a, b in zip(z[i], z[j])))
-        total += (dist - eps - trans) ** 2
+        targets.append(eps + trans)
+    return targets
+
+
+def srl_reference(loss, dyn, z, z_bar, actions, mask, perm, sigma1, horizon, mu_c, data=None) -> float:
+    """mean_i (‖z_i − z_j‖ − T_ij)²."""
+    targets = srl_targets(loss, dyn, z_bar, actions, mask, perm, sigma1, horizon, mu_c, data)
+    z = z.tolist()
+    total = 0.0
+    for i in range(B):
+        dist = math.sqrt(sum((a - b) ** 2 for a, b in zip(z[i], z[perm[i]])))
+        total += (dist - targets[i]) ** 2
     return total / B
 
 
@@ -130,6 +140,23 @@ def test_srl_matches_per_pair_reference(fixed_draws, horizon):
     # perm has a fixed point (3 -> 3): ‖z_3 − z_3‖ = 0 must not produce NaN gradients.
     value.backward()
     assert torch.isfinite(z.grad).all()
+
+
+def test_srl_gradient_reaches_z_only_through_the_distance(fixed_draws):
+    """ε̃ (f_var) and the transition term read sg(z): ∂L/∂z is that of mean((‖z_i − z_j‖ − T_ij)²), T fixed."""
+    perm, sigma1, _ = fixed_draws
+    torch.manual_seed(0)
+    loss = make_aux(SRLConfig(horizon=2), D, A, TinyOnline())
+    z = (torch.rand(B, D) * 2 - 1).requires_grad_()
+    dyn = RecordingDynamics()
+    ctx = make_ctx(z, dyn, 2)
+    loss(ctx)[0].backward()
+    targets = torch.tensor(srl_targets(loss, dyn, z.detach(), ctx.seq_action, ctx.seq_mask, perm, sigma1, 2, 0.5))
+    z_ref = z.detach().clone().requires_grad_()
+    dist = torch.stack([(z_ref[i] - z_ref[perm[i]]).norm() if perm[i] != i else z_ref.new_zeros(())
+                        for i in range(B)])
+    ((dist - targets) ** 2).mean().backward()
+    torch.testing.assert_close(z.grad, z_ref.grad, rtol=1e-5, atol=1e-6)
 
 
 def test_srl_data_rollout_matches_reference(fixed_draws):
@@ -187,6 +214,12 @@ def test_f_var_is_symmetric_bounded_and_starts_off_the_clamp():
     f_ij, f_ji = loss._f_var(zi, zj), loss._f_var(zj, zi)
     torch.testing.assert_close(f_ij, f_ji)
     assert ((f_ij > 1e-4) & (f_ij < 0.5)).all()  # neither clamp active at init, so θ gets a gradient
+    with torch.no_grad():
+        loss.f_var[-1].bias.fill_(20.0)
+    assert (loss._f_var(zi, zj) == 0.5).all()  # softplus ≈ 20, clamped to μ_c
+    with torch.no_grad():
+        loss.f_var[-1].bias.fill_(-40.0)
+    assert (loss._f_var(zi, zj) == 1e-4).all()  # softplus ≈ 0, clamped to the floor
 
 
 def srl_setup(target: str):
@@ -223,3 +256,19 @@ def test_ema_target_is_a_frozen_copy_moved_by_polyak():
     loss.after_update()
     for old, new, src in zip(before, loss.ema.parameters(), online.parameters()):
         torch.testing.assert_close(new, (1 - 0.05) * old + 0.05 * src)
+
+
+def test_ema_target_feeds_the_model_ema_latents():
+    torch.manual_seed(0)
+    online = TinyOnline()
+    loss = make_aux(SRLConfig(target="ema"), D, A, online)
+    with torch.no_grad():
+        for p in online.parameters():  # the online network moves on; the EMA copy has not followed yet
+            p.add_(0.3)
+    obs = torch.randint(0, 256, (B, 9, 9, 9), dtype=torch.uint8)
+    dyn = RecordingDynamics()
+    loss(make_ctx(online(obs), dyn, 2, obs=obs))
+    with torch.no_grad():
+        ema_z = loss.ema(obs)
+    assert not torch.allclose(ema_z, online(obs))
+    torch.testing.assert_close(dyn.calls[0][0], ema_z)  # the rollout starts from the EMA latents

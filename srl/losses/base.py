@@ -42,7 +42,7 @@ class AuxContext:
 
 
 class AuxLoss(nn.Module):
-    """A representation loss; its parameters() are its own only, stepped by the agent's encoder Adam."""
+    """A representation loss; its parameters() are its own only, stepped by the agent's aux Adam (the agent's lr)."""
 
     seq_len: int = 0  # T: length of the action/reward/mask sequence the batch must carry
     seq_obs: int = 0  # T': future observations the batch must carry (seq_next_obs)
