@@ -42,6 +42,8 @@ class TaskConfig:
                "dense or sparse (gridworld: sparse or varibad)")
         _check(self.reward_mode != "varibad" or self.suite == "gridworld", "task.reward_mode", self.reward_mode,
                "dense or sparse: varibad is a gridworld reward")
+        _check(self.action_repeat == 1 or self.suite != "gridworld", "task.action_repeat", self.action_repeat,
+               "1 on the gridworld (one move per agent step)")
         _check(self.stddev_init >= self.stddev_final >= 0.0, "task.stddev_final", self.stddev_final,
                "in [0, stddev_init]")
 
@@ -166,6 +168,9 @@ class MetaConfig:
     burn_in: int = 0  # of a window that starts mid-meta-episode: steps that only warm the belief up
     eval_tasks: int = 0  # tasks per split at each evaluation (evenly spaced over the pool); 0 = all
     oracle: bool = False  # collect on train ∪ test tasks: the papers' oracle reference, a ceiling for OOD tests
+    # Belief agents: n-step targets run on across rollouts, whose ends are resets inside the meta-episode
+    # (VariBAD's BA-MDP, so early rollouts are credited with what they reveal); false: each rollout is an episode.
+    bamdp: bool = True
 
     def __post_init__(self) -> None:
         for key in ("rollouts", "window", "burn_in", "eval_tasks"):
@@ -256,7 +261,7 @@ def register_configs(extra_tasks: tuple[str, ...] = ()) -> None:
     from hydra.core.config_store import ConfigStore
 
     from srl import belief, losses
-    from srl.envs.registry import task_names, task_preset
+    from srl.envs.registry import agent_preset, task_names, task_preset
 
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
@@ -266,7 +271,11 @@ def register_configs(extra_tasks: tuple[str, ...] = ()) -> None:
     belief.register_configs(cs)
     for name in dict.fromkeys([*task_names(), *extra_tasks]):
         suite, task = name.split("/", 1)
-        cs.store(group=f"task/{suite}", name=task, node=TaskConfig(**task_preset(name)))
+        node, agent = TaskConfig(**task_preset(name)), agent_preset(name)
+        if agent:  # the task also sets agent defaults; agent.* on the command line still wins (applied last)
+            cs.store(group=f"task/{suite}", name=task, node={"task": node, "agent": agent}, package="_global_")
+        else:
+            cs.store(group=f"task/{suite}", name=task, node=node)
 
 
 def config_from_yaml(text: str) -> TrainConfig:

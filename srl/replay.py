@@ -280,13 +280,17 @@ class ReplayBuffer:
         return batch, steps, weight.astype(np.float32)
 
     def sample_meta(self, num_meta: int, batch_size: int, rng: np.random.Generator, window: int = 0,
-                    burn_in: int = 0) -> dict[str, np.ndarray]:
+                    burn_in: int = 0, bamdp: bool = True) -> dict[str, np.ndarray]:
         """M meta-episodes (their whole prefixes, for beliefs and the ELBO) and B transitions drawn from them.
 
         Meta-episodes are drawn uniformly (distinct while there are enough); each transition picks one of the M,
         then a transition in it. A meta-episode longer than `window` transitions (window > 0) is cut to a random
         window whose belief starts from the prior; transitions are then drawn after its first burn_in steps
         (unless it starts at step 0) and at least nstep before its end (unless it ends the meta-episode).
+        bamdp: the n-step target runs on across rollouts (VariBAD's BA-MDP): a rollout's end, terminated or not,
+        is a reset inside the meta-episode, so its last step continues into the next rollout's first observation
+        (with the belief carried over); only the meta-episode (or a window's last transition) ends it. Otherwise
+        each rollout is its own episode, as sample() treats it (PEARL). Sequences (seq_*) never cross a rollout.
         Keys besides sample()'s (W = longest window, F = its frames, L + number of rollouts in it):
           meta_obs (M, F, k*C, H, W) uint8 stacked obs of every frame (with state_dim: meta_state (M, F, S) the
           env's state instead); meta_z (M, W) frame of z_t (z_{t+1} is the next frame); meta_action (M, W, A);
@@ -345,11 +349,40 @@ class ReplayBuffer:
             hi = np.array([r[6] for r in rows])[row]
             prefix = lo + (rng.random(batch_size) * (hi - lo)).astype(np.int64)
             batch, steps, weight = self._transitions(trans_episode[row, prefix], trans_pos[row, prefix])
+            if bamdp:
+                steps, weight = self._bamdp_nstep(batch, row, prefix, sizes, trans_episode, trans_pos, trans_slot,
+                                                  meta_z, frame_start, frame_pos)
             batch.update(batch_meta)
             batch.update(meta_row=row, prefix=prefix, next_prefix=prefix + steps,
                          nstep_index=np.minimum(prefix[:, None] + np.arange(self.nstep), sizes[row, None] - 1),
                          nstep_weight=weight)
         return batch
+
+    def _bamdp_nstep(self, batch: dict[str, np.ndarray], row: np.ndarray, prefix: np.ndarray, sizes: np.ndarray,
+                     trans_episode: np.ndarray, trans_pos: np.ndarray, trans_slot: np.ndarray, meta_z: np.ndarray,
+                     frame_start: np.ndarray, frame_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """reward, discount and next_obs of `batch` over transitions prefix..prefix+n-1 of the meta-episode windows
+        (rows of the (M, W) tables); returns (steps used, weight (B, n)) as _transitions does."""
+        size = sizes[row, None]  # (B, 1)
+        j = prefix[:, None] + np.arange(self.nstep)  # (B, n) transitions of the window
+        inside = j < size
+        j = np.minimum(j, size - 1)
+        r = row[:, None]
+        slot = trans_slot[r, j]
+        rollout_end = trans_pos[r, j] == self._lengths[trans_episode[r, j]] - 1
+        # A rollout's end with a next transition in the window is a reset, not an end: d = 1 there.
+        d = np.where(rollout_end & (j + 1 < size), 1.0, self._fields["discount"][slot])
+        step = np.where(inside, self.discount * d, 1.0)
+        after = np.cumprod(step, axis=1)  # (B, n): γ^{i+1} Π_{j<=i} d_{t+j}
+        weight = inside * np.concatenate([np.ones((len(row), 1)), after[:, :-1]], axis=1)
+        batch["reward"] = (weight * self._fields["reward"][slot]).sum(1, keepdims=True).astype(np.float32)
+        batch["discount"] = after[:, -1:].astype(np.float32)
+        steps = inside.sum(1)
+        following = prefix + steps  # (B,) the transition whose z_t frame is next_obs, if the window holds it
+        last = sizes[row] - 1
+        frame = np.where(following <= last, meta_z[row, np.minimum(following, last)], meta_z[row, last] + 1)
+        batch["next_obs"] = self._stack(frame_start[row, frame], frame_pos[row, frame])
+        return steps, weight.astype(np.float32)
 
     def _window(self, start: np.ndarray, length: np.ndarray, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Transitions t..t+n-1: (inside the episode (B, n), slot (B, n)); outside ones repeat the last transition."""

@@ -452,7 +452,8 @@ class Trainer:
         cfg, batch = self.cfg, self.cfg.agent.batch_size
         if self.agent.belief is None:
             return None
-        return lambda rng: self.replay.sample_meta(cfg.meta.batch, batch, rng, cfg.meta.window, cfg.meta.burn_in)
+        return lambda rng: self.replay.sample_meta(cfg.meta.batch, batch, rng, cfg.meta.window, cfg.meta.burn_in,
+                                                   cfg.meta.bamdp)
 
     def close(self) -> None:
         if self.loader is not None:

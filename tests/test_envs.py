@@ -39,6 +39,27 @@ def test_gym_listed_ids_are_registered():
         assert name.split("/", 1)[1] in gym.registry
 
 
+def test_walker_tasks_set_drqv2s_agent_defaults_and_the_command_line_still_wins():
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from srl import cli
+
+    cli.prepare_hydra(["train.py"])
+    with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "cfgs"), version_base="1.3"):
+        cfgs = {key: OmegaConf.to_object(compose("train", overrides=overrides)) for key, overrides in {
+            "walker": ["task=dmc/walker_walk"], "drm": ["task=dmc/walker_run", "agent=drm"],
+            "mine": ["task=dmc/walker_walk", "agent.batch_size=128", "agent.nstep=2"],
+            "reacher": ["task=dmc/reacher_hard"]}.items()}
+    got = {key: (c.agent.name, c.agent.batch_size, c.agent.nstep) for key, c in cfgs.items()}
+    assert got == {"walker": ("drqv2", 512, 1), "drm": ("drm", 512, 1), "mine": ("drqv2", 128, 2),
+                   "reacher": ("drqv2", 256, 3)}
+    assert cfgs["walker"].task == TaskConfig(**task_preset("dmc/walker_walk"))
+    assert "agent" not in task_preset("dmc/walker_walk")
+
+
 def test_presets():
     cup = task_preset("dmc/ball_in_cup_catch")
     assert cup["name"] == "dmc/cup_catch" and cup["difficulty"] == "easy"

@@ -26,9 +26,11 @@ def state(value: int) -> np.ndarray:
     return np.array([value, -value], np.float32)
 
 
-def fill(replay: ReplayBuffer, metas: list[tuple[int, int, list[int]]], first_meta: int = 0) -> dict:
+def fill(replay: ReplayBuffer, metas: list[tuple[int, int, list[int]]], first_meta: int = 0,
+         terminated: tuple[tuple[int, int], ...] = ()) -> dict:
     """Store meta-episodes (task id, meta id, rollout lengths); every frame/reward/action value is unique, and a
-    replay with state_dim 2 gets state (v, −v) with frame v.
+    replay with state_dim 2 gets state (v, −v) with frame v. Steps (meta id, meta step) in `terminated` (each
+    the last of its rollout) are stored with discount 0.
 
     Returns {(meta id, meta step): (reward, frame value of obs_t)} for checking samples against.
     """
@@ -42,7 +44,8 @@ def fill(replay: ReplayBuffer, metas: list[tuple[int, int, list[int]]], first_me
                 value += 1
                 reward = float(meta_id * 1000 + step)
                 truth[(meta_id, step)] = (reward, obs_value)
-                replay.add(np.full(2, step / 100, np.float32), reward, 1.0, frame(value),
+                discount = 0.0 if (meta_id, step) in terminated else 1.0
+                replay.add(np.full(2, step / 100, np.float32), reward, discount, frame(value),
                            state(value) if replay.state_dim else None, task_id=task, meta_id=meta_id,
                            rollout=rollout, meta_step=step)
                 step += 1
@@ -77,10 +80,35 @@ def test_sample_meta_prefixes_task_ids_and_frames():
     assert (batch["next_prefix"] <= lengths[row]).all()
 
 
-def test_nstep_never_crosses_a_meta_episode_or_rollout():
+def test_bamdp_nstep_runs_across_rollouts_but_never_past_a_meta_episode():
+    replay = meta_replay(nstep=3)
+    # Meta-episode 0: rollouts of 2 and 2 steps, the first ended by a termination; meta-episode 1: one rollout
+    # of 3 steps, the last terminated. Frames: meta 0 is 1 2 3 | 4 5 6, meta 1 is 7 8 9 10 (obs_t of step s
+    # is the frame before it, a rollout's last frame is never an obs_t).
+    truth = fill(replay, [(0, 0, [2, 2]), (1, 1, [3])], terminated=((0, 1), (1, 2)))
+    batch = replay.sample_meta(2, 200, np.random.default_rng(1))
+    meta_len = {0: 4, 1: 3}
+    final_frame = {0: 6, 1: 10}
+    for i in range(200):
+        meta_id, step = int(batch["meta_id"][i]), int(batch["meta_step"][i])
+        used = range(step, min(step + 3, meta_len[meta_id]))  # the rollout's end at step 1 is a reset, not an end
+        expected = sum(0.5 ** k * (meta_id * 1000 + s) for k, s in enumerate(used))
+        assert batch["reward"][i, 0] == pytest.approx(expected)
+        ends_terminated = meta_id == 1 and step + 3 > 2  # the meta-episode's own end was a termination
+        assert batch["discount"][i, 0] == pytest.approx(0.0 if ends_terminated else 0.5 ** len(used))
+        nxt = step + len(used)
+        want = truth[(meta_id, nxt)][1] if nxt < meta_len[meta_id] else final_frame[meta_id]
+        assert batch["next_obs"][i, 0, 0, 0] == want  # across the reset: the next rollout's first frame
+        assert batch["next_prefix"][i] == nxt
+        relabel = (batch["nstep_weight"][i] * batch["meta_reward"][batch["meta_row"][i], batch["nstep_index"][i]]).sum()
+        assert relabel == pytest.approx(expected)
+    assert {(int(m), int(s)) for m, s in zip(batch["meta_id"], batch["meta_step"])} == set(truth)
+
+
+def test_nstep_without_bamdp_never_crosses_a_meta_episode_or_rollout():
     replay = meta_replay(nstep=3)
     fill(replay, [(0, 0, [2, 2]), (1, 1, [3])])
-    batch = replay.sample_meta(2, 200, np.random.default_rng(1))
+    batch = replay.sample_meta(2, 200, np.random.default_rng(1), bamdp=False)
     for i in range(200):
         # Independent sum: rewards r_{t+i} of the same rollout only, γ = 0.5, no terminations.
         meta_id, step, rollout = int(batch["meta_id"][i]), int(batch["meta_step"][i]), int(batch["rollout"][i])

@@ -313,6 +313,7 @@ def test_intervals_shorter_than_action_repeat(tmp_path):
     ("task.discount=1.5", "task.discount=1.5 is invalid"),
     ("replay.prefetch=0", "replay.prefetch=0 is invalid"),
     ("num_eval_episodes=-1", "num_eval_episodes=-1 is invalid"),
+    ("task.action_repeat=2", "task.action_repeat=2 is invalid: it must be 1 on the gridworld"),
 ])
 def test_bad_values_are_refused_before_anything_is_written(tmp_path, capsys, override, message):
     run_dir = tmp_path / "existing"

@@ -1,5 +1,5 @@
 # DeepMind Control Suite (SPEC §5). Data read by srl/envs/registry.py, not a Hydra group.
-# preset = defaults <- difficulty[task difficulty] <- tasks[name]
+# preset = defaults <- difficulty[task difficulty] <- tasks[name] (a task's `agent:` entry sets agent defaults)
 defaults:
   action_repeat: 2
   frame_stack: 3
@@ -67,9 +67,10 @@ tasks:
   stacker_stack_4: {}
   swimmer_swimmer6: {}
   swimmer_swimmer15: {}
-  walker_stand: {difficulty: easy}
-  walker_walk: {difficulty: easy}
-  walker_run: {difficulty: medium}
+  # DrQ-v2 (SPEC §1): batch 512 and 1-step returns on walker (`agent:` sets agent defaults for a task)
+  walker_stand: {difficulty: easy, agent: {batch_size: 512, nstep: 1}}
+  walker_walk: {difficulty: easy, agent: {batch_size: 512, nstep: 1}}
+  walker_run: {difficulty: medium, agent: {batch_size: 512, nstep: 1}}
 # Meta-RL task envs (srl/tasks.py families; env.unwrapped.set_task(task.params) picks the task, from the next
 # reset). Valid task names, listed apart from `tasks` (which is exactly dm_control's task list).
 meta_tasks:

@@ -105,12 +105,25 @@ def canonical(name: str) -> str:
     raise _unknown(name)
 
 
-def task_preset(name: str) -> dict:
-    """TaskConfig fields for `name`: suite defaults <- difficulty schedule <- task overrides."""
+def _task_overrides(name: str) -> tuple[str, dict]:
+    """(canonical name, the task's own entry of its suite yaml)."""
     name = canonical(name)
     suite, task = name.split("/", 1)
     cfg = suite_config(suite)
-    overrides = dict((cfg["tasks"][task] if task in cfg["tasks"] else meta_tasks(suite).get(task)) or {})
+    return name, dict((cfg["tasks"][task] if task in cfg["tasks"] else meta_tasks(suite).get(task)) or {})
+
+
+def agent_preset(name: str) -> dict:
+    """Agent defaults the task sets (its yaml entry's `agent`, e.g. DrQ-v2's walker batch and n-step), or {}."""
+    return dict(_task_overrides(name)[1].get("agent", {}))
+
+
+def task_preset(name: str) -> dict:
+    """TaskConfig fields for `name`: suite defaults <- difficulty schedule <- task overrides."""
+    name, overrides = _task_overrides(name)
+    overrides.pop("agent", None)
+    suite, task = name.split("/", 1)
+    cfg = suite_config(suite)
     if suite == "gym" and task not in cfg["tasks"]:
         import gymnasium as gym
 
