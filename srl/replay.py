@@ -301,6 +301,8 @@ class ReplayBuffer:
         """
         if not self.meta:
             raise ValueError("sample_meta() needs a replay built with meta=True")
+        if window and window < burn_in + self.nstep:
+            raise ValueError(f"sample_meta(window={window}) needs window >= burn_in + nstep = {burn_in + self.nstep}")
         with self._lock:
             num = len(self._meta_first)
             if num == 0:

@@ -14,6 +14,7 @@ from srl.belief import (IMAGINERS, REGISTRY, BeliefConfig, GMMConfig, LDMConfig,
                         make_belief, make_imaginer, register_configs)
 from srl.belief.gmm import kl_to_uniform, occupancy_coefficients
 from srl.belief.imagine import ImagineConfig
+import srl.belief.ldm as ldm_module
 from srl.belief.ldm import ldm_weights
 from srl.belief.sdvt import sdvt_compositions
 
@@ -149,6 +150,12 @@ def test_policy_input_is_detached_only_when_the_elbo_trains_the_head():
     assert x.requires_grad and x.shape == (2, 4, critic_trained.out_dim)
 
 
+def test_rl2_gru_has_no_elbo_loss():
+    head = heads(decoder=False, kl_weight=1.0)["gru"]  # trained by the critic only
+    loss, metrics = head.loss(transitions(2, 5), torch.ones(2, 5))
+    assert loss.item() == 0.0 and metrics["belief_kl"] > 0
+
+
 def test_gru_kl_regulariser_is_between_consecutive_prefixes():
     torch.manual_seed(4)
     head = heads(kl_weight=1.0)["gru"]
@@ -194,10 +201,21 @@ def test_gmm_regulariser_adds_the_categorical_and_occupancy_terms():
     torch.testing.assert_close(reg, expected)
 
 
-def test_gumbel_softmax_samples_lie_on_the_simplex():
-    y = F.gumbel_softmax(torch.randn(100, 7), tau=0.5)
-    torch.testing.assert_close(y.sum(-1), torch.ones(100))
+@pytest.mark.parametrize("tau", [0.01, 1.0])
+def test_gmm_draws_compositions_on_the_simplex_at_its_temperature(monkeypatch, tau):
+    torch.manual_seed(0)
+    head = make_belief(GMMConfig(n_subtasks=4, gumbel_tau=tau), D, A, "dmc")
+    seq, mask = transitions(32, 4), torch.ones(32, 4)
+    drawn = []
+    z_of = head._z
+    monkeypatch.setattr(head, "_z", lambda h, y: drawn.append(y) or z_of(h, y))
+    head.elbo_terms(head.states(seq, mask), torch.randint(0, 5, (32, 3)))
+    y = drawn[0]  # (B, P, K)
+    torch.testing.assert_close(y.sum(-1), torch.ones(32, 3))
     assert (y >= 0).all()
+    top = y.max(-1).values
+    share_one_hot = (top > 0.99).float().mean()
+    assert share_one_hot > 0.9 if tau == 0.01 else share_one_hot < 0.5  # near one-hot when cold
 
 
 def test_gmm_tracks_the_running_mean_composition_in_training_only():
@@ -258,7 +276,7 @@ def test_ldm_weights_sum_to_one_within_bounds(beta, n):
         assert (alpha < 0).any()
 
 
-def test_ldm_rewards_decode_the_mixture_of_source_beliefs():
+def test_ldm_rewards_decode_the_mixture_of_source_beliefs(monkeypatch):
     torch.manual_seed(8)
     head = heads(p_drop=0.0)["gru"]
     imaginer = make_imaginer(LDMConfig(n_mix=2, beta=1.0), head)
@@ -270,6 +288,17 @@ def test_ldm_rewards_decode_the_mixture_of_source_beliefs():
     reward = imaginer(seq, mask, sources, torch.ones(B, n, L))
     assert reward.shape == (B, L, 1) and not reward.requires_grad
     assert torch.equal(reward[1, 3:], torch.zeros(2, 1))
+    # The value: with α fixed and the belief samples at their means, b̃_t = Σ_i α_i μ_t^(i) decodes to r̃.
+    alpha = torch.tensor([[0.3, 0.7], [1.2, -0.2], [0.5, 0.5]])
+    monkeypatch.setattr(ldm_module, "ldm_weights", lambda *args: alpha)
+    monkeypatch.setattr(ldm_module, "rsample", lambda mu, logvar: mu)
+    with torch.no_grad():
+        flat_sources = Transitions(*(x.flatten(0, 1) for x in (sources.z, sources.action, sources.reward,
+                                                                sources.z_next)))
+        mu = head(flat_sources, torch.ones(B * n, L))[0].unflatten(0, (B, n))
+        mixed = alpha[:, 0, None, None] * mu[:, 0] + alpha[:, 1, None, None] * mu[:, 1]  # (B, L+1, d)
+        want = head.decoder(mixed[:, :L], seq.z, seq.action, seq.z_next) * mask.unsqueeze(-1)
+    torch.testing.assert_close(imaginer(seq, mask, sources, torch.ones(B, n, L)), want)
     with pytest.raises(ValueError, match="needs source"):
         imaginer(seq, mask)
     with pytest.raises(ValueError, match="expected n = 2"):

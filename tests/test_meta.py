@@ -164,6 +164,8 @@ def test_window_cuts_long_meta_episodes_and_keeps_indices_consistent():
     replay = meta_replay(nstep=2)
     fill(replay, [(0, 0, [10, 10]), (1, 1, [10, 10])])
     batch = replay.sample_meta(2, 128, np.random.default_rng(3), window=6, burn_in=2)
+    with pytest.raises(ValueError, match="needs window >= burn_in \\+ nstep = 4"):
+        replay.sample_meta(2, 8, np.random.default_rng(3), window=3, burn_in=2)
     assert batch["meta_mask"].shape[1] == 6 and (batch["meta_mask"].sum(1) == 6).all()
     row, prefix = batch["meta_row"], batch["prefix"]
     assert (prefix < 6).all() and (batch["next_prefix"] <= 6).all()

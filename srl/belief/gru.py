@@ -85,4 +85,6 @@ class GRUBelief(RecurrentBelief):
         prev_logvar = torch.cat([torch.zeros_like(logvar[:, :1]), logvar[:, :-1]], 1)
         mu_t, logvar_t = at_prefix(mu, prefix), at_prefix(logvar, prefix)  # (B, P, d)
         kl = gaussian_kl(mu_t, logvar_t, at_prefix(prev_mu, prefix), at_prefix(prev_logvar, prefix))  # (B, P)
-        return rsample(mu_t, logvar_t), self.cfg.kl_weight * kl, {"belief_kl": kl.mean()}
+        # The KL is the ELBO's: without a decoder (RL²) the critic alone trains the head.
+        weight = self.cfg.kl_weight if self.decoder is not None else 0.0
+        return rsample(mu_t, logvar_t), weight * kl, {"belief_kl": kl.mean()}
