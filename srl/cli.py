@@ -23,6 +23,7 @@ def prepare_hydra(argv: list[str]) -> None:
     from srl.config import register_configs
     from srl.envs.registry import UnknownTaskError, canonical, task_names
 
+    _check_resume(argv[1:])
     listed = set(task_names())
     extra = []
     for name in _task_choices(argv[1:]):
@@ -35,6 +36,19 @@ def prepare_hydra(argv: list[str]) -> None:
     OmegaConf.register_new_resolver("run_dir", lambda resume, default: resume or default, replace=True)
     OmegaConf.register_new_resolver("slug", _slug, replace=True)
     register_configs(tuple(extra))
+
+
+def _check_resume(args: list[str]) -> None:
+    """resume= names a run directory and comes alone: the run continues with its own config.yaml."""
+    resume = [a.partition("=")[2] for a in args if a.partition("=")[0] == "resume"]
+    if not resume or resume[0] in ("", "null"):
+        return
+    if Path(resume[0]).is_file():
+        fail(f"resume={resume[0]} is a file: resume takes the run directory, resume={Path(resume[0]).parent}.")
+    ignored = [a for a in args if "=" in a and a.partition("=")[0] != "resume" and not a.startswith("hydra.")]
+    if ignored:
+        fail(f"resume={resume[0]} continues that run with its own config.yaml, so {' '.join(ignored)} would be "
+             f"ignored. Drop them to resume, or start a new run with them.")
 
 
 def _task_choices(args: list[str]) -> list[str]:
@@ -89,6 +103,7 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[object, str]:
                 raise UserError(f"{run_dir} already holds a run with a different config ({'; '.join(changed)}). "
                                 f"Choose a new run directory, or resume it unchanged with resume={run_dir}.")
         config = config_from_yaml(text)
+        check_device(config.device)
         if config.is_meta:
             from srl.tasks import make_family
 
@@ -108,25 +123,48 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[object, str]:
         raise UserError(str(e).strip()) from e
 
 
+def check_device(name: str) -> None:
+    """Refuse a CUDA device this torch cannot use, before anything runs."""
+    import torch
+
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        why = "this torch is a CPU build" if torch.version.cuda is None else "no CUDA device is visible"
+        raise ValueError(f"device={name}, but {why} (torch {torch.__version__}). Use device=auto or cpu, or install "
+                         f"a CUDA build of torch on a machine with a GPU.")
+
+
 def train(cfg: DictConfig, run_dir: Path) -> None:
     from srl.agent import NonFiniteError
     from srl.checkpoint import CheckpointError
+    from srl.envs.registry import needs_gl
     from srl.envs.rendering import RenderBackendError, setup_gl
     from srl.trainer import EnvironmentFault, Trainer  # mujoco is imported later, by the suite modules
 
     existed = (run_dir / "config.yaml").exists()
+    trainer = None
     try:
         config, text = resolve_run(cfg, run_dir)
-        setup_gl(config.render.backend)
+        if needs_gl(config.task.suite):
+            setup_gl(config.render.backend)
         if not existed:
             tmp = run_dir / ".config.yaml.tmp"
             tmp.write_text(text)
             os.replace(tmp, run_dir / "config.yaml")
-        Trainer(config, run_dir, text).train()
+        try:
+            trainer = Trainer(config, run_dir, text)
+        except ValueError as e:  # settings the envs or networks refuse (e.g. a discrete action space)
+            if not existed:
+                (run_dir / "config.yaml").unlink()
+            raise UserError(str(e).strip()) from e
+        trainer.train()
     except (UserError, CheckpointError, RenderBackendError) as e:
         if not existed and run_dir.is_dir() and not any(run_dir.iterdir()):
             run_dir.rmdir()
         fail(str(e), code=2)
+    except KeyboardInterrupt:
+        done = f"at frame {trainer.frame}" if trainer is not None else "before training started"
+        fail(f"interrupted {done}. The last checkpoint in {run_dir} is intact: continue with resume={run_dir}.",
+             code=130)
     except (NonFiniteError, EnvironmentFault) as e:
         fail(str(e), code=1)
     except OSError as e:
@@ -141,7 +179,8 @@ def evaluate(cfg: DictConfig) -> dict:
 
     from srl.checkpoint import CheckpointError, load_checkpoint
     from srl.config import config_from_yaml
-    from srl.envs.rendering import setup_gl
+    from srl.envs.registry import needs_gl
+    from srl.envs.rendering import RenderBackendError, setup_gl
 
     try:
         cfg = OmegaConf.to_object(cfg)
@@ -157,7 +196,9 @@ def evaluate(cfg: DictConfig) -> dict:
 
             train_cfg.task = TaskConfig(**task_preset(cfg.task))
         train_cfg.device = cfg.device
-        setup_gl(train_cfg.render.backend)
+        check_device(cfg.device)
+        if needs_gl(train_cfg.task.suite):
+            setup_gl(train_cfg.render.backend)
         from srl.envs import make_env
         from srl.evaluate import run_episodes
         from srl.trainer import belief_state_dim, check_compatible, load_agent_state, make_agent
@@ -182,7 +223,7 @@ def evaluate(cfg: DictConfig) -> dict:
                       {"checkpoint": str(path), "task": task.name, "frame": payload["frame"]})
             summary["viz"] = str(path.parent / "viz")
         env.close()
-    except (CheckpointError, ValueError, KeyError) as e:
+    except (CheckpointError, ValueError, KeyError, RenderBackendError) as e:
         fail(str(e))
     summary = {"checkpoint": str(path), "task": train_cfg.task.name, "frame": payload["frame"], "policy": cfg.policy,
                **summary}

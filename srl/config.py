@@ -34,9 +34,10 @@ class TaskConfig:
         _check("/" in self.name, "task.name", self.name, "of the form suite/task, e.g. dmc/walker_run")
         _check(self.difficulty in ("easy", "medium", "hard"), "task.difficulty", self.difficulty,
                "one of easy, medium, hard")
-        for key in ("action_repeat", "frame_stack", "image_size", "episode_frames", "num_train_frames",
-                    "stddev_duration"):
+        for key in ("action_repeat", "frame_stack", "episode_frames", "num_train_frames", "stddev_duration"):
             _check(getattr(self, key) > 0, f"task.{key}", getattr(self, key), "a positive integer")
+        _check(self.image_size >= 15, "task.image_size", self.image_size,
+               "at least 15 (the encoder's four 3×3 convolutions need it)")
         _check(0.0 < self.discount <= 1.0, "task.discount", self.discount, "in (0, 1]")
         _check(self.reward_mode in ("dense", "sparse", "varibad"), "task.reward_mode", self.reward_mode,
                "dense or sparse (gridworld: sparse or varibad)")
@@ -326,6 +327,8 @@ class EvalConfig:
     viz_saliency: int = 6  # states (evenly spaced over the rollouts) with a saliency map
 
     def __post_init__(self) -> None:
+        _check(self.device == "auto" or self.device.split(":")[0] in ("cpu", "cuda"), "device", self.device,
+               "auto, cpu or cuda[:N]")
         _check(self.episodes > 0, "episodes", self.episodes, "a positive integer")
         _check(self.meta_tasks >= 0, "meta_tasks", self.meta_tasks, "zero or positive")
         _check(self.meta_repeats > 0, "meta_repeats", self.meta_repeats, "a positive integer")

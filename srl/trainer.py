@@ -78,6 +78,14 @@ def check_compatible(payload: dict, obs_shape: tuple[int, ...], action_dim: int,
                               f"Evaluate it on the task it was trained on (task={payload['task']}).")
 
 
+def config_changes(checkpoint_yaml: str, run_yaml: str) -> list[str]:
+    """'key: value (checkpoint) vs value (run)' for every setting that differs, resume aside."""
+    saved = _flatten(OmegaConf.to_container(OmegaConf.create(checkpoint_yaml)))
+    now = _flatten(OmegaConf.to_container(OmegaConf.create(run_yaml)))
+    return [f"{k}: {saved.get(k)!r} (checkpoint) vs {now.get(k)!r} (run)"
+            for k in sorted(set(saved) | set(now)) if k != "resume" and saved.get(k) != now.get(k)]
+
+
 def _flatten(tree: dict, prefix: str = "") -> dict[str, object]:
     out: dict[str, object] = {}
     for key, value in tree.items():
@@ -112,10 +120,7 @@ def load_agent_state(agent: DrQV2Agent, payload: dict, config_yaml: str, path: P
         except (RuntimeError, ValueError, KeyError) as e:  # e.g. optimizer state of another layout
             problems.append(str(e).strip().splitlines()[0])
     # The configs say why the shapes differ (e.g. agent.hidden_dim); the tensors say what differs.
-    saved = _flatten(OmegaConf.to_container(OmegaConf.create(payload.get("config", "{}"))))
-    now = _flatten(OmegaConf.to_container(OmegaConf.create(config_yaml)))
-    changed = [f"{k}: {saved.get(k)!r} (checkpoint) vs {now.get(k)!r} (run)"
-               for k in sorted(set(saved) | set(now)) if k != "resume" and saved.get(k) != now.get(k)]
+    changed = config_changes(payload.get("config", "{}"), config_yaml)
     shown = "; ".join(problems[:6]) + (f"; and {len(problems) - 6} more" if len(problems) > 6 else "")
     raise CheckpointError(f"checkpoint {path} was made for another architecture: {shown} (checkpoint vs this "
                           f"run). Config differences: {'; '.join(changed) or 'none recorded'}. Resume it with the "
@@ -197,6 +202,10 @@ class Trainer:
                 print(f"warning: {e} Trying the previous checkpoint.", file=sys.stderr)
                 continue
             check_compatible(payload, self.obs_shape, self.action_dim, path)
+            changed = config_changes(payload.get("config", "{}"), self.config_yaml)
+            if changed:  # e.g. a checkpoint copied in from another run: the run's own config.yaml is followed
+                print(f"warning: {path} was saved under another config than {self.run_dir / 'config.yaml'} "
+                      f"({'; '.join(changed[:6])}); resuming with config.yaml.", file=sys.stderr)
             payload["path"] = str(path)
             return payload
         if problems:
@@ -278,6 +287,9 @@ class Trainer:
             tqdm.write(f"run {self.run_dir} is already complete ({self.frame} frames); nothing to do.")
             self.close()
             return
+        if total_frames <= cfg.agent.num_seed_frames:
+            tqdm.write(f"warning: num_train_frames={total_frames} is within agent.num_seed_frames="
+                       f"{cfg.agent.num_seed_frames}, so no update will run; lower agent.num_seed_frames to train.")
         if self.step == 0 and cfg.num_eval_episodes > 0:
             self.evaluate()
         # Evaluations and checkpoints happen at episode ends, so a resumed run starts a fresh episode.

@@ -23,6 +23,12 @@ def run(script: str, *args: str, timeout: float = 300) -> subprocess.CompletedPr
                           timeout=timeout, cwd=ROOT, env=env)
 
 
+def _cuda_available() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
 def rows(path: Path) -> list[dict]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
@@ -131,6 +137,9 @@ def test_corrupt_checkpoint_is_refused_and_kept(trained_run, tmp_path):
     ("task=dmc/walker_wakl", "Did you mean: dmc/walker_walk"),
     ("precision=fp8", "precision"),
     ("task.reward_mode=shaped", "task.reward_mode"),
+    ("task.image_size=7", "task.image_size=7 is invalid: it must be at least 15"),
+    ("task=gym/CartPole-v1", "Discrete action space"),  # refused by the env, after validation: still clean
+    *([("device=cuda", "this torch is a CPU build")] if not _cuda_available() else []),
 ])
 def test_bad_input_fails_clearly_and_writes_nothing(tmp_path, override, message):
     run_dir = tmp_path / "existing"
@@ -156,6 +165,23 @@ def test_run_from_an_older_srl_resumes_in_place(trained_run, tmp_path):
     changed = run("train.py", *TINY, "aux=srl", "num_train_frames=300", "eval_every_frames=150",
                   "checkpoint_every_frames=100", "compile=true", f"hydra.run.dir={run_dir}")
     assert changed.returncode == 2 and "compile: False (run) vs True (now)" in changed.stderr, changed.stderr
+
+
+def test_eval_device_is_validated():
+    from srl.config import EvalConfig
+
+    with pytest.raises(ValueError, match="device='tpu' is invalid: it must be auto, cpu or cuda"):
+        EvalConfig(checkpoint="x", device="tpu")
+
+
+def test_resume_takes_the_run_directory_and_no_other_overrides(trained_run):
+    before = sorted(p.name for p in trained_run.iterdir())
+    file = run("train.py", f"resume={trained_run / 'checkpoint.pt'}", timeout=120)
+    assert file.returncode == 2 and f"resume takes the run directory, resume={trained_run}." in file.stderr
+    extra = run("train.py", f"resume={trained_run}", "seed=3", "aux=dbc", timeout=120)
+    assert extra.returncode == 2 and "seed=3 aux=dbc would be ignored" in extra.stderr, extra.stderr
+    assert "Traceback" not in file.stderr + extra.stderr
+    assert sorted(p.name for p in trained_run.iterdir()) == before
 
 
 def test_changed_config_in_existing_run_is_refused(trained_run):

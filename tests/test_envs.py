@@ -60,6 +60,18 @@ def test_walker_tasks_set_drqv2s_agent_defaults_and_the_command_line_still_wins(
     assert "agent" not in task_preset("dmc/walker_walk")
 
 
+def test_mujoco_gl_values_mujoco_does_not_know_or_that_contradict_render_backend_are_refused(monkeypatch):
+    from srl.envs.rendering import RenderBackendError
+
+    monkeypatch.setenv("MUJOCO_GL", "foo")
+    with pytest.raises(RenderBackendError, match="MUJOCO_GL=foo is not a backend mujoco knows"):
+        setup_gl()
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    with pytest.raises(RenderBackendError, match="render.backend=osmesa asks for osmesa, but MUJOCO_GL=egl"):
+        setup_gl("osmesa")
+    assert setup_gl("egl") == setup_gl("auto") == "egl"
+
+
 def test_presets():
     cup = task_preset("dmc/ball_in_cup_catch")
     assert cup["name"] == "dmc/cup_catch" and cup["difficulty"] == "easy"

@@ -9,6 +9,7 @@ import csv
 import importlib.util
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -302,6 +303,44 @@ def test_intervals_shorter_than_action_repeat(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------ bad input
+def test_the_gridworld_needs_no_opengl(tmp_path, monkeypatch):
+    import srl.envs.rendering as rendering
+
+    def no_gl(backend="auto"):
+        raise rendering.RenderBackendError("no OpenGL on this machine")
+
+    monkeypatch.setattr(rendering, "setup_gl", no_gl)
+    (tmp_path / "r").mkdir()  # Hydra makes the run directory
+    cli.train(composed(), tmp_path / "r")
+    assert (tmp_path / "r" / "checkpoint.pt").exists()
+
+
+def test_ctrl_c_names_the_checkpoint_to_resume_from(tmp_path, monkeypatch, capsys):
+    def interrupted(self):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Trainer, "train", interrupted)
+    (tmp_path / "r").mkdir()
+    with pytest.raises(SystemExit) as exit_info:
+        cli.train(composed(), tmp_path / "r")
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 130 and f"continue with resume={tmp_path / 'r'}" in err, err
+
+
+def test_checkpoint_of_another_run_is_resumed_with_a_warning(tmp_path, capsys):
+    train(tmp_path / "a")
+    cfg, text = config(tmp_path / "b", "seed=7")
+    shutil.copy(tmp_path / "a" / "checkpoint.pt", tmp_path / "b" / "checkpoint.pt")
+    Trainer(cfg, tmp_path / "b", text).close()
+    err = capsys.readouterr().err
+    assert "was saved under another config" in err and "seed: 1 (checkpoint) vs 7 (run)" in err, err
+
+
+def test_no_update_run_is_announced(tmp_path, capsys):
+    train(tmp_path / "r")  # TINY: 150 frames, 10,000 seed frames
+    assert "no update will run; lower agent.num_seed_frames" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("override, message", [
     ("num_train_frames=-5", "num_train_frames=-5 is invalid"),
     ("agent.nstep=0", "agent.nstep=0 is invalid"),

@@ -14,6 +14,11 @@ SUITES = {"dmc": ("srl.envs.dmc", True), "metaworld": ("srl.envs.metaworld", Tru
           "gym": ("srl.envs.gym", True)}
 
 
+def needs_gl(suite: str) -> bool:
+    """Whether the suite renders with OpenGL (MuJoCo); the gridworld draws with numpy."""
+    return SUITES[suite][1]
+
+
 class UnknownTaskError(ValueError):
     """A task name that no suite knows."""
 

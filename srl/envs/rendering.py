@@ -82,7 +82,13 @@ def _set(backend: str) -> str:
 def setup_gl(backend: str = "auto") -> str:
     """Choose MUJOCO_GL (and PYOPENGL_PLATFORM to match) before mujoco is imported; returns the backend."""
     chosen = os.environ.get("MUJOCO_GL")
-    if chosen:  # the user's (or an earlier call's) choice wins
+    if chosen:  # the user's (or an earlier call's) choice wins, if mujoco knows it
+        if chosen not in (*BACKENDS, "glfw"):
+            raise RenderBackendError(f"MUJOCO_GL={chosen} is not a backend mujoco knows (egl, osmesa, glfw). Unset "
+                                     f"it to let srl choose (EGL, then OSMesa), or set MUJOCO_GL=egl or osmesa.")
+        if backend not in ("auto", chosen):
+            raise RenderBackendError(f"render.backend={backend} asks for {backend}, but MUJOCO_GL={chosen} is set and "
+                                     f"mujoco obeys it. Unset MUJOCO_GL, or use render.backend=auto or {chosen}.")
         os.environ.setdefault("PYOPENGL_PLATFORM", chosen)
         return chosen
     if "mujoco" in sys.modules:
