@@ -306,6 +306,8 @@ def typed_config(text: str) -> DictConfig:
     for key, schema in (("agent", agent_schema), ("aux", aux_schema), ("task", TaskConfig), ("belief", belief_schema),
                         ("imagine", imagine_schema)):
         typed[key] = OmegaConf.structured(schema)
+    if "meta" in raw and "bamdp" not in raw.meta:  # runs from before meta.bamdp trained rollouts as episodes
+        typed.meta.bamdp = False
     return OmegaConf.merge(typed, raw)
 
 

@@ -17,7 +17,7 @@ REPS = 200
 
 
 def write_run(root: Path, task: str, method: str, seed: int, rewards, frames=None, planned: int | None = None,
-              success=None, eval_every: int = 10_000, csv: bool = True) -> Path:
+              success=None, eval_every: int = 10_000, csv: bool = True, extra: str = "") -> Path:
     """A run directory as the trainer writes it: config.yaml and eval.csv (one row per evaluation)."""
     frames = list(frames if frames is not None else range(0, eval_every * len(rewards), eval_every))
     run = root / f"{task.replace('/', '-')}_{method}_s{seed}"
@@ -26,7 +26,7 @@ def write_run(root: Path, task: str, method: str, seed: int, rewards, frames=Non
     (run / "config.yaml").write_text(
         f"seed: {seed}\nnum_train_frames: null\neval_every_frames: {eval_every}\n"
         f"task:\n  name: {task}\n  num_train_frames: {planned}\n"
-        f"agent:\n  name: drqv2\naux:\n  name: {method}\n")
+        f"agent:\n  name: drqv2\naux:\n  name: {method}\n{extra}")
     if csv:
         header = "frame,step,episode,episode_reward,episode_length,fps,total_time"
         header += ",success_rate" if success else ""
@@ -140,6 +140,20 @@ def test_missing_seeds_are_flagged(tmp_path):
     assert cell(table, "all", "dbc", "mean").value == pytest.approx(np.mean([0.18, 0.135]))
     md = compare([tmp_path], tmp_path / "out", reps=REPS)
     assert "| dmc/walker_run | dbc | 2 | 1, 2 | **missing seeds [3]** |" in md
+
+
+def test_runs_of_one_method_with_different_settings_or_no_common_trained_frame_are_flagged(tmp_path):
+    write_run(tmp_path, "dmc/reacher_hard", "srl", 1, [0, 100])
+    write_run(tmp_path, "dmc/reacher_hard", "srl", 2, [0, 120], extra="precision: bf16\nsave_video: false\n")
+    write_run(tmp_path, "dmc/reacher_hard", "dbc", 1, [0, 90])
+    write_run(tmp_path, "dmc/reacher_hard", "dbc", 2, [0, 80], extra="save_video: false\n")  # bookkeeping only
+    md = compare([tmp_path], tmp_path / "out", reps=REPS)
+    assert "| dmc/reacher_hard | srl | 2 | 1, 2 | **settings differ: precision (bf16 | fp32)** |" in md
+    assert "| dmc/reacher_hard | dbc | 2 | 1, 2 |  |" in md
+    other = tmp_path / "grid"
+    write_run(other, "dmc/walker_run", "srl", 1, [0, 50, 90], eval_every=4000)
+    write_run(other, "dmc/walker_run", "srl", 2, [0, 70], eval_every=10_000)
+    assert "0 **(before any training" in compare([other], other / "out", reps=REPS)
 
 
 def test_minmax_and_success_normalisation(tmp_path):

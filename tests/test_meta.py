@@ -105,6 +105,15 @@ def test_bamdp_nstep_runs_across_rollouts_but_never_past_a_meta_episode():
     assert {(int(m), int(s)) for m, s in zip(batch["meta_id"], batch["meta_step"])} == set(truth)
 
 
+def test_runs_from_before_bamdp_keep_training_rollouts_as_episodes():
+    from srl.config import typed_config
+
+    old = "agent: {name: drqv2}\naux: {name: none}\ntask: {name: gridworld/5}\nmeta: {rollouts: 3}\n"
+    assert typed_config(old).meta.bamdp is False
+    assert typed_config(old.replace("rollouts: 3", "rollouts: 3, bamdp: true")).meta.bamdp is True
+    assert typed_config(old.replace("meta: {rollouts: 3}\n", "")).meta.bamdp is True  # new runs: the default
+
+
 def test_nstep_without_bamdp_never_crosses_a_meta_episode_or_rollout():
     replay = meta_replay(nstep=3)
     fill(replay, [(0, 0, [2, 2]), (1, 1, [3])])

@@ -14,7 +14,7 @@ import seaborn as sns
 from rliable import plot_utils
 
 from srl.compare.runs import (COLUMNS, CompareError, Run, eval_grid, final_scores, load_runs, score_curves,
-                              seed_report, task_bounds)
+                              seed_report, setting_conflicts, task_bounds)
 from srl.compare.stats import (AGGREGATES, ALL_TASKS, aggregate, common_tasks, mean_curves, method_order,
                                performance_profiles, probability_of_improvement, tau_range)
 
@@ -46,12 +46,19 @@ def _frames_section(runs: Sequence[Run], base: str, grids: dict[str, np.ndarray]
         limiting = [os.path.relpath(r.path, base) for r in runs if r.task == task and r.status == "incomplete"
                     and r.evals["point"].iloc[-1] == grid[-1]]
         span = f"[{bounds[task][0]:g}, {bounds[task][1]:g}]" if bounds else "not normalised"
-        frame_rows.append((task, int(grid[-1]), span, ", ".join(limiting) or "-"))
+        shown = f"{int(grid[-1])} **(before any training: the runs share no later eval point)**" if grid[-1] == 0 \
+            else int(grid[-1])
+        frame_rows.append((task, shown, span, ", ".join(limiting) or "-"))
     seed_rows = []
+    conflicts = setting_conflicts(runs)
     for task, by_method in seed_report(runs).items():
         for method, (seeds, missing, dupes) in by_method.items():
+            differ = conflicts.get((task, method), [])
             flags = ([f"**missing seeds {missing}**"] if missing else []) + \
-                    ([f"**duplicate seeds {dupes}**"] if dupes else [])
+                    ([f"**duplicate seeds {dupes}**"] if dupes else []) + \
+                    ([f"**settings differ: {'; '.join(differ[:4])}" + (f"; and {len(differ) - 4} more" if
+                                                                      len(differ) > 4 else "") + "**"]
+                     if differ else [])
             seed_rows.append((task, method, len(seeds), ", ".join(map(str, seeds)) or "-", "; ".join(flags)))
     return "\n".join([
         "## Comparison frame and seeds", "",

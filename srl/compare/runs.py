@@ -12,6 +12,9 @@ import pandas as pd
 from omegaconf import OmegaConf
 
 COLUMNS = {"return": "episode_reward", "success": "success_rate"}
+# Config keys that runs of one method may differ in without changing what they learn (prefixes end in ".").
+BOOKKEEPING = ("seed", "resume", "device", "save_video", "checkpoint_every_frames", "log_every_updates", "wandb.",
+               "replay.save", "replay.prefetch")
 DMC_BOUNDS = (0.0, 1000.0)  # dm_control rewards are in [0, 1] per step over 1000-step episodes
 
 
@@ -30,6 +33,7 @@ class Run:
     planned_frames: int
     eval_every_frames: int
     evals: pd.DataFrame  # eval.csv rows plus `point`, the eval_every_frames grid frame they belong to
+    settings: dict  # the flattened config.yaml without the keys that cannot change results (BOOKKEEPING)
 
     @property
     def last_frame(self) -> Optional[int]:
@@ -55,7 +59,7 @@ def find_run_dirs(paths: Sequence[Path]) -> list[Path]:
             raise CompareError(f"{root} does not exist.")
         for dirpath, dirnames, filenames in os.walk(root):
             if "config.yaml" in filenames:
-                found.append(Path(dirpath))
+                found.append(Path(dirpath).resolve())
                 dirnames.clear()  # a run dir holds videos and checkpoints, never further runs
             else:
                 dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
@@ -95,7 +99,33 @@ def load_run(path: Path, group_by: Sequence[str] = ("aux",)) -> Run:
     eval_every = int(OmegaConf.select(cfg, "eval_every_frames", default=None) or 1)  # absent: exact frames
     return Run(path=path, task=str(get("task.name")), method="+".join(str(get(f"{g}.name")) for g in group_by),
                seed=int(get("seed")), planned_frames=int(planned), eval_every_frames=eval_every,
-               evals=_read_evals(path, eval_every))
+               evals=_read_evals(path, eval_every), settings=_settings(cfg))
+
+
+def _settings(cfg) -> dict:
+    """Flattened config, the schemas' defaults filled in (a key newer than a run is no difference)."""
+    from srl.config import typed_config
+
+    try:
+        cfg = typed_config(OmegaConf.to_yaml(cfg))
+    except Exception:  # noqa: BLE001 - not an srl config (or one too old to type): compare it as written
+        pass
+    flat = pd.json_normalize(OmegaConf.to_container(cfg, resolve=False)).iloc[0].to_dict()
+    return {k: v for k, v in flat.items() if not k.startswith(BOOKKEEPING)}
+
+
+def setting_conflicts(runs: Sequence[Run]) -> dict[tuple[str, str], list[str]]:
+    """Per (task, method): 'key (value | value ...)' for each setting its included runs disagree on."""
+    groups: dict[tuple[str, str], list[Run]] = defaultdict(list)
+    for run in runs:
+        if run.included:
+            groups[(run.task, run.method)].append(run)
+    conflicts = {}
+    for key, group in groups.items():
+        names = sorted(set().union(*(r.settings for r in group)))
+        differ = [n for n in names if len({repr(r.settings.get(n)) for r in group}) > 1]
+        conflicts[key] = [f"{n} ({' | '.join(sorted({str(r.settings.get(n)) for r in group}))})" for n in differ]
+    return conflicts
 
 
 def load_runs(paths: Sequence[Path | str], group_by: Sequence[str] = ("aux",)) -> list[Run]:
