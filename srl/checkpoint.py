@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import pickle
 import random
+import re
 import zipfile
 from pathlib import Path
 
@@ -35,16 +36,22 @@ def save_checkpoint(path: Path, payload: dict) -> None:
 def load_checkpoint(path: Path) -> dict:
     """Load plain data; anything else (pickled objects, torn files) raises CheckpointError naming the file."""
     path = Path(path)
+    if path.is_dir():
+        inside = f": pass {path / 'checkpoint.pt'}" if (path / "checkpoint.pt").is_file() else ", not a file"
+        raise CheckpointError(f"checkpoint {path} is a directory{inside}.")
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist.")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
+        # torch's message is long and colours its advice; the refused global is what names the problem.
+        lines = [re.sub(r"\x1b\[[0-9;]*m", "", line).strip() for line in str(e).splitlines()]
+        detail = next((line for line in lines if "GLOBAL" in line), lines[0] if lines else "").split(". Please")[0]
         raise CheckpointError(
             f"checkpoint {path} holds objects other than plain tensors and containers, so it was refused "
-            f"(loading it could execute code). Only load checkpoints written by srl. Details: {e}") from e
-    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError) as e:
-        raise CheckpointError(f"checkpoint {path} is corrupt or truncated ({e}). Use an earlier checkpoint "
+            f"(loading it could execute code). Only load checkpoints written by srl. Details: {detail}") from e
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, KeyError, ValueError) as e:
+        raise CheckpointError(f"checkpoint {path} is corrupt, truncated or not a checkpoint ({e}). Use an earlier checkpoint "
                               f"or start a new run directory.") from e
     if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"checkpoint {path} is not an srl checkpoint of format {FORMAT_VERSION}.")

@@ -199,7 +199,8 @@ class Trainer:
             except CheckpointError as e:
                 problems.append(str(e))
                 self._latest_is_torn = self._latest_is_torn or name == CHECKPOINT
-                print(f"warning: {e} Trying the previous checkpoint.", file=sys.stderr)
+                if name == CHECKPOINT:
+                    print(f"warning: {e} Trying the previous checkpoint.", file=sys.stderr)
                 continue
             check_compatible(payload, self.obs_shape, self.action_dim, path)
             changed = config_changes(payload.get("config", "{}"), self.config_yaml)

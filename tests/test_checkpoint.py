@@ -32,8 +32,17 @@ def test_truncated_checkpoint_is_refused(tmp_path):
     save_checkpoint(path, {"weights": torch.randn(1000)})
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
-    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+    with pytest.raises(CheckpointError, match="corrupt, truncated or not a checkpoint"):
         load_checkpoint(path)
+
+
+def test_a_text_file_or_a_run_directory_is_named_as_such(tmp_path):
+    (tmp_path / "notes.txt").write_text("hello\n")
+    with pytest.raises(CheckpointError, match="not a checkpoint"):
+        load_checkpoint(tmp_path / "notes.txt")
+    save_checkpoint(tmp_path / "checkpoint.pt", {"step": 1})
+    with pytest.raises(CheckpointError, match=f"is a directory: pass {tmp_path / 'checkpoint.pt'}"):
+        load_checkpoint(tmp_path)
 
 
 def test_failed_write_keeps_previous_file(tmp_path, monkeypatch):

@@ -122,7 +122,7 @@ def test_corrupt_checkpoint_is_refused_and_kept(trained_run, tmp_path):
     (run_dir / "checkpoint.pt").write_bytes(data[:1000])
     result = run("train.py", f"resume={run_dir}")
     assert result.returncode == 2
-    assert "corrupt or truncated" in result.stderr and "Nothing was overwritten" in result.stderr
+    assert "corrupt, truncated or not a checkpoint" in result.stderr and "Nothing was overwritten" in result.stderr
     assert (run_dir / "checkpoint.pt").read_bytes() == data[:1000]
     assert sorted(p.name for p in run_dir.iterdir()) == ["checkpoint.pt", "config.yaml"]
 
