@@ -319,7 +319,8 @@ def main() -> None:
         return
 
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--quick", action="store_true", help="fewer updates, env steps, short e2e (about 3 min on an idle 2-core CPU)")
+    parser.add_argument("--quick", action="store_true",
+                        help="fewer updates, env steps, short e2e (about 3 min on an idle 2-core CPU)")
     parser.add_argument("--aux", default="none,srl,dbc")
     parser.add_argument("--precision", default="fp32,bf16")
     parser.add_argument("--batch", type=int, default=256)

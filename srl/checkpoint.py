@@ -51,8 +51,8 @@ def load_checkpoint(path: Path) -> dict:
             f"checkpoint {path} holds objects other than plain tensors and containers, so it was refused "
             f"(loading it could execute code). Only load checkpoints written by srl. Details: {detail}") from e
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, KeyError, ValueError) as e:
-        raise CheckpointError(f"checkpoint {path} is corrupt, truncated or not a checkpoint ({e}). Use an earlier checkpoint "
-                              f"or start a new run directory.") from e
+        raise CheckpointError(f"checkpoint {path} is corrupt, truncated or not a checkpoint ({e}). Use an earlier "
+                              f"checkpoint or start a new run directory.") from e
     if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"checkpoint {path} is not an srl checkpoint of format {FORMAT_VERSION}.")
     return payload

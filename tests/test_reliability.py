@@ -142,7 +142,8 @@ def test_torn_latest_checkpoint_resumes_from_previous_and_keeps_it(tmp_path, cap
     cfg, text = config(run_dir)
     trainer = Trainer(cfg, run_dir, text)
     err = capsys.readouterr().err
-    assert "warning" in err and str(run_dir / "checkpoint.pt") in err and "corrupt, truncated or not a checkpoint" in err
+    assert "warning" in err and str(run_dir / "checkpoint.pt") in err
+    assert "corrupt, truncated or not a checkpoint" in err
     assert trainer.step == prev["step"] and trainer.episode == prev["episode"]
     trainer.start_time = 0
     trainer.save()  # the torn file is replaced; the good previous one is not overwritten by it
