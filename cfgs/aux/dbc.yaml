@@ -6,5 +6,5 @@ defaults:
 name: dbc
 coef: 0.5             # bisim_coef
 distance: per_dim     # per_dim | norm
-reward_coef: 1.0      # reward decoder MSE, relative to the bisimulation term
+reward_coef: 2.0      # reward decoder MSE relative to the bisimulation term: weight 0.5 x 2 = 1, as DBC's code
 decoder_hidden: 512

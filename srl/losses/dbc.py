@@ -10,8 +10,9 @@ Decisions where SPEC leaves room:
 - The reward decoder predicts r_t from ẑ ~ P̂(z_t, a_t) drawn as μ + σ·ξ (reparameterised) with the online
   z: its MSE reaches the encoder and trunk through μ(z), σ(z), but the model's weights enter detached, so
   the dynamics model is trained by its own NLL only (SPEC §2) and does not become a reward predictor.
-- L_r is added to the bisimulation loss inside L_aux, so both are weighted by coef (0.5); reward_coef
-  weighs it relative to the bisimulation term.
+- L_r is added to the bisimulation loss inside L_aux, so both are weighted by coef (0.5); reward_coef 2
+  gives it weight coef · reward_coef = 1 beside the critic loss, as the public code adds it (bisim_coef · L +
+  L_r).
 """
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ class DBCConfig(AuxConfig):
     name: str = "dbc"
     coef: float = 0.5  # DBC's bisim_coef
     distance: str = "per_dim"  # per_dim: smooth-L1 and W2 per coordinate | norm: ‖·‖₂ and W2 of the vector
-    reward_coef: float = 1.0  # weight of the reward decoder's MSE beside the bisimulation term
+    reward_coef: float = 2.0  # the reward MSE's weight relative to the bisimulation term (coef · 2 = 1 overall)
     decoder_hidden: int = 512
 
     def __post_init__(self) -> None:
