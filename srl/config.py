@@ -43,8 +43,6 @@ class TaskConfig:
                "dense or sparse (gridworld: sparse or varibad)")
         _check(self.reward_mode != "varibad" or self.suite == "gridworld", "task.reward_mode", self.reward_mode,
                "dense or sparse: varibad is a gridworld reward")
-        _check(self.action_repeat == 1 or self.suite != "gridworld", "task.action_repeat", self.action_repeat,
-               "1 on the gridworld (one move per agent step)")
         _check(self.stddev_init >= self.stddev_final >= 0.0, "task.stddev_final", self.stddev_final,
                "in [0, stddev_init]")
 

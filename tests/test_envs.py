@@ -163,6 +163,19 @@ def test_gridworld_episode_length_and_seeded_goals():
     assert len(drawn) > 5 and (0, 0) not in drawn  # sampled from all cells but the start
 
 
+def test_gridworld_repeats_each_move_action_repeat_times():
+    env = make_env(TaskConfig(**{**task_preset("gridworld/7"), "action_repeat": 2}), RenderConfig(), seed=3)
+    env.reset(seed=3)
+    env.step(np.array([1.0, 0.0], np.float32))  # right, twice
+    assert env.unwrapped.pos == (0, 2)
+    steps, trunc = 1, False
+    while not trunc:
+        trunc = env.step(np.zeros(2, np.float32))[3]
+        steps += 1
+    assert steps == 14  # the 28 frames of gridworld/7 (frames = agent steps × action_repeat)
+    env.close()
+
+
 def test_gridworld_varibad_reward_mode():
     env = make_env(TaskConfig(**{**task_preset("gridworld/5"), "reward_mode": "varibad"}), RenderConfig(), seed=0)
     env.unwrapped.set_goal((0, 1))

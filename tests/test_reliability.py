@@ -353,7 +353,6 @@ def test_no_update_run_is_announced(tmp_path, capsys):
     ("task.discount=1.5", "task.discount=1.5 is invalid"),
     ("replay.prefetch=0", "replay.prefetch=0 is invalid"),
     ("num_eval_episodes=-1", "num_eval_episodes=-1 is invalid"),
-    ("task.action_repeat=2", "task.action_repeat=2 is invalid: it must be 1 on the gridworld"),
     ("meta.rollouts=4 replay.capacity=60", "at least one meta-episode (meta.rollouts × the task's 20 steps = 80)"),
 ])
 def test_bad_values_are_refused_before_anything_is_written(tmp_path, capsys, override, message):

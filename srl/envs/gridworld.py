@@ -28,7 +28,8 @@ class GridWorld(PixelEnv):
 
     def __init__(self, size: int, episode_steps: int, image_size: int = 84, goals: Sequence[Cell] | None = None,
                  start: Cell = (0, 0), step_penalty: float = 0.0, terminate_on_goal: bool = True,
-                 dead_zone: float = 0.3, seed: int | None = None):
+                 dead_zone: float = 0.3, seed: int | None = None, action_repeat: int = 1):
+        """episode_steps counts moves (simulator steps): an agent step repeats its move action_repeat times."""
         self.size = size
         self.start = tuple(start)
         self.goals = [tuple(g) for g in goals] if goals is not None else [
@@ -44,7 +45,7 @@ class GridWorld(PixelEnv):
         self._background = self._draw_background(image_size)
         self._canvas = self._background.copy()
         self._drawn: Cell | None = None
-        super().__init__(2, image_size, 1, episode_steps, seed)
+        super().__init__(2, image_size, action_repeat, episode_steps, seed)
 
     def _draw_background(self, image_size: int) -> np.ndarray:
         image = np.empty((image_size, image_size, 3), np.uint8)
@@ -125,4 +126,5 @@ def make(task: TaskConfig, render: RenderConfig, seed: int) -> PixelEnv:
     step on it, never ending early (VariBAD's gridworld, where returning to a found goal is what pays)."""
     varibad = task.reward_mode == "varibad"
     return GridWorld(int(task.name.split("/", 1)[1]), task.episode_frames, task.image_size, seed=seed,
-                     step_penalty=0.1 if varibad else 0.0, terminate_on_goal=not varibad)
+                     step_penalty=0.1 if varibad else 0.0, terminate_on_goal=not varibad,
+                     action_repeat=task.action_repeat)
