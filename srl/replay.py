@@ -248,26 +248,22 @@ class ReplayBuffer:
             t = u - (self._ends[episode] - self._lengths[episode])  # (B,) position of the transition in its episode
             return self._transitions(episode, t)[0]
 
-    def _transitions(self, episode: np.ndarray, t: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    def _transitions(self, episode: np.ndarray, t: np.ndarray, nstep: bool = True
+                     ) -> tuple[dict[str, np.ndarray], np.ndarray | None, np.ndarray | None]:
         """The batch of transitions t of episodes (positions in the ring's episode list), both (B,), with
-        (steps m used by the n-step target (B,), weight (B, n) of r_{t+i} in the n-step reward)."""
-        batch_size = len(t)
+        (steps m used by the n-step target (B,), weight (B, n) of r_{t+i} in the n-step reward); without
+        `nstep` the batch lacks reward, discount and next_obs (the caller's n-step target sets them)."""
         start, length = self._starts[episode], self._lengths[episode]  # (B,)
         batch = {"obs": self._stack(start, t)}
         for name, array in self._fields.items():
             if name not in _NSTEP_FIELDS:
                 batch[name] = array[(start + t) % self.num_slots]
 
-        inside, slot = self._window(start, length, t, self.nstep)  # (B, n)
-        # γ d_{t+i} inside the episode and 1 beyond it, so the running product stops at the episode end.
-        step = np.where(inside, self.discount * self._fields["discount"][slot], 1.0)
-        after = np.cumprod(step, axis=1)  # (B, n): γ^{i+1} Π_{j<=i} d_{t+j}
-        before = np.concatenate([np.ones((batch_size, 1)), after[:, :-1]], axis=1)
-        weight = inside * before
-        batch["reward"] = (weight * self._fields["reward"][slot]).sum(1, keepdims=True).astype(np.float32)
-        batch["discount"] = after[:, -1:].astype(np.float32)
-        steps = inside.sum(1)
-        batch["next_obs"] = self._stack(start, t + steps)
+        steps = weight = None
+        if nstep:
+            inside, slot = self._window(start, length, t, self.nstep)  # (B, n)
+            steps, weight = self._nstep_target(batch, slot, inside, self._fields["discount"][slot])
+            batch["next_obs"] = self._stack(start, t + steps)
 
         if self.seq_len:
             inside, slot = self._window(start, length, t, self.seq_len)  # (B, T)
@@ -277,7 +273,19 @@ class ReplayBuffer:
         if self.seq_obs:
             pos = np.minimum(t[:, None] + 1 + np.arange(self.seq_obs), length[:, None])  # (B, T')
             batch["seq_next_obs"] = self._stack(start, pos)
-        return batch, steps, weight.astype(np.float32)
+        return batch, steps, weight
+
+    def _nstep_target(self, batch: dict[str, np.ndarray], slot: np.ndarray, inside: np.ndarray,
+                      d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """batch's n-step reward and discount from transitions `slot` (B, n), `inside` the target's horizon, with
+        discounts d; returns (steps m used (B,), weight (B, n) of r_{t+i} in the reward)."""
+        # γ d_{t+i} inside and 1 beyond, so the running product stops where the target ends.
+        step = np.where(inside, self.discount * d, 1.0)
+        after = np.cumprod(step, axis=1)  # (B, n): γ^{i+1} Π_{j<=i} d_{t+j}
+        weight = inside * np.concatenate([np.ones((len(slot), 1)), after[:, :-1]], axis=1)
+        batch["reward"] = (weight * self._fields["reward"][slot]).sum(1, keepdims=True).astype(np.float32)
+        batch["discount"] = after[:, -1:].astype(np.float32)
+        return inside.sum(1), weight.astype(np.float32)
 
     def sample_meta(self, num_meta: int, batch_size: int, rng: np.random.Generator, window: int = 0,
                     burn_in: int = 0, bamdp: bool = True) -> dict[str, np.ndarray]:
@@ -350,7 +358,7 @@ class ReplayBuffer:
             lo = np.array([r[5] for r in rows])[row]
             hi = np.array([r[6] for r in rows])[row]
             prefix = lo + (rng.random(batch_size) * (hi - lo)).astype(np.int64)
-            batch, steps, weight = self._transitions(trans_episode[row, prefix], trans_pos[row, prefix])
+            batch, steps, weight = self._transitions(trans_episode[row, prefix], trans_pos[row, prefix], not bamdp)
             if bamdp:
                 steps, weight = self._bamdp_nstep(batch, row, prefix, sizes, trans_episode, trans_pos, trans_slot,
                                                   meta_z, frame_start, frame_pos)
@@ -374,17 +382,12 @@ class ReplayBuffer:
         rollout_end = trans_pos[r, j] == self._lengths[trans_episode[r, j]] - 1
         # A rollout's end with a next transition in the window is a reset, not an end: d = 1 there.
         d = np.where(rollout_end & (j + 1 < size), 1.0, self._fields["discount"][slot])
-        step = np.where(inside, self.discount * d, 1.0)
-        after = np.cumprod(step, axis=1)  # (B, n): γ^{i+1} Π_{j<=i} d_{t+j}
-        weight = inside * np.concatenate([np.ones((len(row), 1)), after[:, :-1]], axis=1)
-        batch["reward"] = (weight * self._fields["reward"][slot]).sum(1, keepdims=True).astype(np.float32)
-        batch["discount"] = after[:, -1:].astype(np.float32)
-        steps = inside.sum(1)
+        steps, weight = self._nstep_target(batch, slot, inside, d)
         following = prefix + steps  # (B,) the transition whose z_t frame is next_obs, if the window holds it
         last = sizes[row] - 1
         frame = np.where(following <= last, meta_z[row, np.minimum(following, last)], meta_z[row, last] + 1)
         batch["next_obs"] = self._stack(frame_start[row, frame], frame_pos[row, frame])
-        return steps, weight.astype(np.float32)
+        return steps, weight
 
     def _window(self, start: np.ndarray, length: np.ndarray, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Transitions t..t+n-1: (inside the episode (B, n), slot (B, n)); outside ones repeat the last transition."""
