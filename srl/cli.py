@@ -138,6 +138,7 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
     from srl.checkpoint import CheckpointError
     from srl.envs.registry import needs_gl
     from srl.envs.rendering import RenderBackendError, setup_gl
+    from srl.signals import Stopped
     from srl.trainer import EnvironmentFault, Trainer  # mujoco is imported later, by the suite modules
 
     existed = (run_dir / "config.yaml").exists()
@@ -161,6 +162,9 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
         if not existed and run_dir.is_dir() and not any(run_dir.iterdir()):
             run_dir.rmdir()
         fail(str(e), code=2)
+    except Stopped as e:
+        fail(f"stopped by {e} at frame {trainer.frame}, after saving {run_dir / 'checkpoint.pt'} there (the "
+             f"unfinished episode is dropped): continue with resume={run_dir}.", code=128 + e.signum)
     except KeyboardInterrupt:
         done = f"at frame {trainer.frame}" if trainer is not None else "before training started"
         fail(f"interrupted {done}. The last checkpoint in {run_dir} is intact: continue with resume={run_dir}.",

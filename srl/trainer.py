@@ -21,6 +21,7 @@ from srl.envs import make_env
 from srl.evaluate import env_state, run_episodes, run_meta_episodes
 from srl.logger import Logger
 from srl.replay import ReplayBuffer, ReplayLoader
+from srl.signals import StopSignals
 from srl.tasks import Task, TaskFamily, make_family
 
 MAX_ENV_FAULTS_IN_A_ROW = 3
@@ -302,8 +303,13 @@ class Trainer:
         bar = tqdm(total=total_frames, initial=self.frame, unit="frame", dynamic_ncols=True, smoothing=0.05)
         obs = self._begin_episode(seed=cfg.seed + self.episode)
         ep_reward, ep_length, ep_success, ep_start = 0.0, 0, False, time.time()
+        stop = StopSignals()
         try:
+            stop.catch()
             while self.frame < total_frames:
+                if stop.received is not None:  # the unfinished episode is not stored; a resumed run starts anew
+                    self.save()
+                    stop.stop()
                 action = self.agent.act(obs, self.step, eval_mode=False, context=self.context)
                 if self.step >= seed_steps and self.step % cfg.agent.update_every_steps == 0 \
                         and self.replay.num_episodes > 0:
@@ -372,6 +378,7 @@ class Trainer:
                 self.evaluate()
             self.save()
         finally:
+            stop.release()
             bar.close()
             self.close()
 

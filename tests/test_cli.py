@@ -114,6 +114,33 @@ def test_sigkill_then_resume_continues_counters_and_replay(tmp_path):
     assert len(list((run_dir / "replay").glob("*.npz"))) >= episodes_on_disk
 
 
+def test_sigterm_saves_a_checkpoint_at_the_current_step_then_resume_finishes(tmp_path):
+    run_dir = tmp_path / "r"
+    args = [*TINY, "aux=none", "num_train_frames=600", "eval_every_frames=100000", "num_eval_episodes=1",
+            "checkpoint_every_frames=100000", f"hydra.run.dir={run_dir}"]
+    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *args], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    log = run_dir / "train.csv"
+    while not (log.exists() and len(rows(log)) >= 4) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
+    assert "stopped by SIGTERM" in err and f"continue with resume={run_dir}" in err, err[-3000:]
+    import torch
+
+    saved = torch.load(run_dir / "checkpoint.pt", weights_only=True)  # no periodic checkpoint came before it
+    logged = rows(run_dir / "train.csv")
+    assert 0 < int(logged[-1]["frame"]) <= saved["frame"] < 600 and saved["episode"] == len(logged)
+    assert len(list((run_dir / "replay").glob("*.npz"))) == len(logged)
+
+    result = run("train.py", f"resume={run_dir}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert f"resumed from {run_dir / 'checkpoint.pt'} at frame {saved['frame']}" in result.stdout
+    assert [int(r["frame"]) for r in rows(run_dir / "eval.csv")] == [0, 600]
+
+
 def test_corrupt_checkpoint_is_refused_and_kept(trained_run, tmp_path):
     run_dir = tmp_path / "copy"
     run_dir.mkdir()

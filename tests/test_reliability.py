@@ -10,6 +10,7 @@ import importlib.util
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -24,6 +25,7 @@ from srl.agent import NonFiniteError
 from srl.checkpoint import CheckpointError, load_checkpoint
 import srl.trainer as trainer_module
 from srl.replay import ReplayBuffer
+from srl.signals import StopSignals, Stopped
 from srl.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -326,6 +328,48 @@ def test_ctrl_c_names_the_checkpoint_to_resume_from(tmp_path, monkeypatch, capsy
         cli.train(composed(), tmp_path / "r")
     err = capsys.readouterr().err
     assert exit_info.value.code == 130 and f"continue with resume={tmp_path / 'r'}" in err, err
+
+
+def test_a_signal_saves_the_current_step_then_reaches_the_earlier_handler(tmp_path, monkeypatch):
+    """SIGUSR1 mid-episode: checkpoint at that step, partial episode dropped, then e.g. submitit's requeue runs."""
+    cfg, text = config(tmp_path / "r", "agent.num_seed_frames=40", "checkpoint_every_frames=100000",
+                       "num_train_frames=400")
+    trainer = Trainer(cfg, tmp_path / "r", text)
+    store = trainer._store_transition
+    monkeypatch.setattr(trainer, "_store_transition", lambda *a: (
+        os.kill(os.getpid(), signal.SIGUSR1) if trainer.step == 77 else None, store(*a))[1])
+    calls = []
+
+    def earlier(signum, frame):
+        payload = load_checkpoint(tmp_path / "r" / "checkpoint.pt")  # already written when the handler runs
+        calls.append((signum, payload["step"], payload["episode"]))
+
+    previous = signal.signal(signal.SIGUSR1, earlier)
+    try:
+        with pytest.raises(Stopped):
+            trainer.train()
+        assert signal.getsignal(signal.SIGUSR1) is earlier  # handed back once training stops
+    finally:
+        signal.signal(signal.SIGUSR1, previous)
+    assert calls == [(signal.SIGUSR1, 78, trainer.episode)] and trainer.episode > 0
+    assert len(list((tmp_path / "r" / "replay").glob("*.npz"))) == trainer.episode  # the partial one is dropped
+    resumed = Trainer(cfg, tmp_path / "r", text)
+    assert (resumed.step, resumed.episode, resumed.replay.num_episodes) == (78, trainer.episode, trainer.episode)
+    resumed.train()
+    assert resumed.frame == 400
+
+
+def test_second_ctrl_c_stops_at_once():
+    stop = StopSignals()
+    stop.catch()
+    try:
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.received == signal.SIGINT
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+    finally:
+        stop.release()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
 def test_checkpoint_of_another_run_is_resumed_with_a_warning(tmp_path, capsys):
