@@ -59,11 +59,9 @@ def train(run_dir: Path, overrides: list[str]) -> tuple[Path, int, float]:
 def sampled_return(run_dir: Path, repeats: int) -> float:
     """Last-rollout return on the test goals of the run's final checkpoint, drawing actions at its σ."""
     subprocess.run([sys.executable, str(ROOT / "eval.py"), f"checkpoint={run_dir / 'checkpoint.pt'}", "device=cpu",
-                    "policy=sample", f"meta_repeats={repeats}"], cwd=ROOT, check=True, capture_output=True,
-                   env={**os.environ, "OMP_NUM_THREADS": "1"})
-    summary = json.loads((run_dir / "eval.json").read_text())
-    (run_dir / "eval_sample.json").write_text(json.dumps(summary, indent=2) + "\n")
-    return summary["test"]["return"][-1]
+                    "policy=sample", f"meta_repeats={repeats}", f"out={run_dir / 'eval_sample.json'}"], cwd=ROOT,
+                   check=True, capture_output=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    return json.loads((run_dir / "eval_sample.json").read_text())["test"]["return"][-1]
 
 
 def sampled_table(scores: dict[str, list[float]], reps: int) -> str:

@@ -178,7 +178,7 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
 
 
 def evaluate(cfg: DictConfig) -> dict:
-    """Run episodes from a checkpoint; print a JSON summary and write it as eval.json beside the checkpoint."""
+    """Run episodes from a checkpoint; print a JSON summary and write it to `out` (eval.json beside the checkpoint)."""
     import torch
 
     from srl.checkpoint import CheckpointError, load_checkpoint
@@ -230,12 +230,16 @@ def evaluate(cfg: DictConfig) -> dict:
     except (CheckpointError, ValueError, KeyError, RenderBackendError) as e:
         fail(str(e))
     summary = {"checkpoint": str(path), "task": train_cfg.task.name, "frame": payload["frame"], "policy": cfg.policy,
-               **summary}
+               "seed": cfg.seed, **summary}
     text = json.dumps(summary, indent=2)
     print(text)
-    tmp = path.parent / ".eval.json.tmp"
-    tmp.write_text(text + "\n")
-    os.replace(tmp, path.parent / "eval.json")
+    out = Path(cfg.out) if cfg.out is not None else path.parent / "eval.json"
+    tmp = out.parent / f".{out.name}.tmp"
+    try:
+        tmp.write_text(text + "\n")
+        os.replace(tmp, out)
+    except OSError as e:
+        fail(f"could not write the summary to {out} ({e}); it is printed above. Pass out=<file> to write it elsewhere.")
     return summary
 
 

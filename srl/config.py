@@ -320,6 +320,7 @@ class EvalConfig:
     meta_tasks: int = 0  # meta-RL checkpoints: tasks per split (0 = every task)
     meta_repeats: int = 1  # meta-RL checkpoints: meta-episodes per task (more than 1 matters with policy=sample)
     policy: str = "mean"  # mean | sample: act with the policy mean or draw at the checkpoint step's σ
+    out: Optional[str] = None  # where the JSON summary goes; None = eval.json beside the checkpoint
     viz: bool = False  # also write <run>/viz/: closest latent pairs, saliency, latent PCA (srl/visualize.py)
     viz_episodes: int = 2  # policy-mean episodes whose states the visuals use
     viz_pairs: int = 4  # closest pairs shown

@@ -58,7 +58,7 @@ def test_train_writes_logs_checkpoint_video_and_replay(trained_run):
     assert list((trained_run / "tb").iterdir())
 
 
-def test_eval_prints_and_writes_summary(trained_run):
+def test_eval_prints_and_writes_summary(trained_run, tmp_path):
     result = run("eval.py", f"checkpoint={trained_run / 'checkpoint.pt'}", "episodes=3", "video=true",
                  "policy=sample")
     assert result.returncode == 0, result.stderr[-3000:]
@@ -69,8 +69,14 @@ def test_eval_prints_and_writes_summary(trained_run):
     assert json.loads((trained_run / "eval.json").read_text()) == summary
     assert (trained_run / "videos" / "eval_checkpoint.mp4").is_file()
     # `seed` fixes the policy's draws as well as the env: the same command gives the same scores.
-    again = run("eval.py", f"checkpoint={trained_run / 'checkpoint.pt'}", "episodes=3", "policy=sample")
+    assert summary["seed"] == 0
+    again = run("eval.py", f"checkpoint={trained_run / 'checkpoint.pt'}", "episodes=3", "policy=sample",
+                f"out={tmp_path / 'again.json'}")
     assert json.loads(again.stdout[again.stdout.index("{"):]) == summary
+    assert json.loads((tmp_path / "again.json").read_text()) == summary
+    run("eval.py", f"checkpoint={trained_run / 'checkpoint.pt'}", "episodes=1", f"out={tmp_path / 'again.json'}")
+    assert json.loads((tmp_path / "again.json").read_text())["episodes"] == 1
+    assert json.loads((trained_run / "eval.json").read_text()) == summary  # out= leaves eval.json alone
 
 
 def test_eval_refuses_checkpoint_of_another_shape(trained_run):
