@@ -182,7 +182,7 @@ def evaluate(cfg: DictConfig) -> dict:
     import torch
 
     from srl.checkpoint import CheckpointError, load_checkpoint
-    from srl.config import config_from_yaml
+    from srl.config import EvalConfig, config_from_yaml
     from srl.envs.registry import needs_gl
     from srl.envs.rendering import RenderBackendError, setup_gl
 
@@ -200,6 +200,12 @@ def evaluate(cfg: DictConfig) -> dict:
 
             train_cfg.task = TaskConfig(**task_preset(cfg.task))
         train_cfg.device = cfg.device
+        applies = ("meta_tasks", "meta_repeats") if train_cfg.is_meta else ("episodes",)
+        ignored = [f"{k}={getattr(cfg, k)}" for k in ("episodes", "meta_tasks", "meta_repeats")
+                   if k not in applies and getattr(cfg, k) != getattr(EvalConfig, k)]
+        if ignored:
+            print(f"warning: {' '.join(ignored)} does not apply to a {'meta-RL' if train_cfg.is_meta else 'plain'} "
+                  f"checkpoint and is ignored; {' and '.join(applies)} set how much is evaluated.", file=sys.stderr)
         check_device(cfg.device)
         if needs_gl(train_cfg.task.suite):
             setup_gl(train_cfg.render.backend)

@@ -300,7 +300,9 @@ class Trainer:
         pending: dict[str, list[float]] = defaultdict(list)
         consecutive_skips, last_skipped = 0, self.agent.skipped_updates
         updates = 0
-        bar = tqdm(total=total_frames, initial=self.frame, unit="frame", dynamic_ncols=True, smoothing=0.05)
+        # disable=None: the bar only on a terminal; a redirected stderr (Slurm logs) would fill with its redraws.
+        bar = tqdm(total=total_frames, initial=self.frame, unit="frame", dynamic_ncols=True, smoothing=0.05,
+                   disable=None)
         obs = self._begin_episode(seed=cfg.seed + self.episode)
         ep_reward, ep_length, ep_success, ep_start = 0.0, 0, False, time.time()
         stop = StopSignals()

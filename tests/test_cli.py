@@ -74,7 +74,9 @@ def test_eval_prints_and_writes_summary(trained_run, tmp_path):
                 f"out={tmp_path / 'again.json'}")
     assert json.loads(again.stdout[again.stdout.index("{"):]) == summary
     assert json.loads((tmp_path / "again.json").read_text()) == summary
-    run("eval.py", f"checkpoint={trained_run / 'checkpoint.pt'}", "episodes=1", f"out={tmp_path / 'again.json'}")
+    once = run("eval.py", f"checkpoint={trained_run / 'checkpoint.pt'}", "episodes=1", "meta_repeats=3",
+               f"out={tmp_path / 'again.json'}")
+    assert "meta_repeats=3 does not apply to a plain checkpoint and is ignored" in once.stderr, once.stderr
     assert json.loads((tmp_path / "again.json").read_text())["episodes"] == 1
     assert json.loads((trained_run / "eval.json").read_text()) == summary  # out= leaves eval.json alone
 
