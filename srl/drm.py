@@ -176,7 +176,6 @@ class DrMAgent(DrQV2Agent):
             self.perturbs = step // cfg.perturb_every
 
         if metrics is not None:
-            # The same keys on every logged update: update.csv's header is fixed by its first row.
             metrics.update({"drm/dormant_ratio": self.dormant, "drm/perturb_factor": alpha,
                             "drm/lambda": self.target_mix(),
                             "drm/awaken_step": float(-1 if self.awaken_step is None else self.awaken_step),

@@ -10,35 +10,41 @@ from srl.config import WandbConfig
 
 
 class CSVLog:
-    """Append-only CSV whose header is fixed by its first row; rows are flushed as they are written."""
+    """Append-only CSV, flushed per row; a row with new keys widens the header (earlier rows get blanks)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path) -> None:
         self.path = path
         self.fields: list[str] | None = None
         if path.exists() and path.stat().st_size > 0:
             with open(path, newline="") as f:
                 self.fields = next(csv.reader(f), None)
 
-    def truncate_after(self, frame: int) -> None:
-        """Drop rows logged after `frame` (written after the checkpoint a resumed run continues from; -1: all)."""
-        if self.fields is None:
-            return
+    def _rewrite(self, fields: list[str], last_frame: float = float("inf")) -> None:
+        """Rewrite the file atomically under `fields`, keeping the rows logged at or before `last_frame`."""
         with open(self.path, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if int(float(r["frame"])) <= frame]
+            rows = [r for r in csv.DictReader(f) if int(float(r["frame"])) <= last_frame]
         tmp = self.path.with_name(f".{self.path.name}.tmp")
         with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=self.fields)
+            writer = csv.DictWriter(f, fieldnames=fields)
             writer.writeheader()
             writer.writerows(rows)
         os.replace(tmp, self.path)
+        self.fields = fields
+
+    def truncate_after(self, frame: int) -> None:
+        """Drop rows logged after `frame` (written after the checkpoint a resumed run continues from; -1: all)."""
+        if self.fields is not None:
+            self._rewrite(self.fields, frame)
 
     def write(self, row: dict) -> None:
-        new = self.fields is None
-        if new:
+        fresh = self.fields is None
+        if fresh:
             self.fields = list(row)
+        elif any(k not in self.fields for k in row):  # e.g. metrics that first appear after a skipped update
+            self._rewrite(self.fields + [k for k in row if k not in self.fields])
         with open(self.path, "a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
-            if new:
+            writer = csv.DictWriter(f, fieldnames=self.fields)
+            if fresh:
                 writer.writeheader()
             writer.writerow(row)
 

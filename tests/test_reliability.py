@@ -24,6 +24,7 @@ from srl import cli
 from srl.agent import NonFiniteError
 from srl.checkpoint import CheckpointError, load_checkpoint
 import srl.trainer as trainer_module
+from srl.logger import CSVLog
 from srl.replay import ReplayBuffer
 from srl.signals import StopSignals, Stopped
 from srl.trainer import Trainer
@@ -357,6 +358,19 @@ def test_a_signal_saves_the_current_step_then_reaches_the_earlier_handler(tmp_pa
     assert (resumed.step, resumed.episode, resumed.replay.num_episodes) == (78, trainer.episode, trainer.episode)
     resumed.train()
     assert resumed.frame == 400
+
+
+def test_csv_header_widens_for_metrics_that_appear_later(tmp_path):
+    log = CSVLog(tmp_path / "update.csv")
+    log.write({"frame": 2, "skipped_updates": 1.0})  # the first update was not finite: no loss yet
+    log.write({"frame": 4, "skipped_updates": 1.0, "critic_loss": 0.5})
+    resumed = CSVLog(tmp_path / "update.csv")
+    resumed.truncate_after(4)
+    resumed.write({"frame": 6, "critic_loss": 0.25, "aux/loss": 0.1})
+    assert rows(tmp_path / "update.csv") == [
+        {"frame": "2", "skipped_updates": "1.0", "critic_loss": "", "aux/loss": ""},
+        {"frame": "4", "skipped_updates": "1.0", "critic_loss": "0.5", "aux/loss": ""},
+        {"frame": "6", "skipped_updates": "", "critic_loss": "0.25", "aux/loss": "0.1"}]
 
 
 def test_second_ctrl_c_stops_at_once():

@@ -84,7 +84,7 @@ class BeliefLearner(nn.Module):
         if self.imaginer is not None:
             with torch.no_grad():
                 imagined = self._imagine(seq, mask, batch["meta_task"]) if self.imaginer.cfg.fraction else None
-            # The same keys on every logged update (update.csv's header is fixed by its first row).
+            # Zeros when nothing is relabelled: their per-episode means in update.csv average over every update.
             metrics["imaginary_rows"] = metrics["imaginary_reward"] = torch.zeros(())
             metrics["imaginary_collected"] = (batch["meta_task"] == IMAGINARY_TASK).float().mean()
             if imagined is not None:
@@ -110,7 +110,7 @@ class BeliefLearner(nn.Module):
         if bool(real.all()):
             return self.head.loss(seq, mask, states)
         if not bool(real.any()):
-            # All imaginary (rare): no gradient for the head, but the same metric keys (update.csv's header).
+            # All imaginary (rare): no gradient for the head, but its metrics still enter the per-episode means.
             loss, metrics = self.head.loss(seq, mask, states)
             return loss * 0.0, metrics
         rows = real.nonzero().squeeze(1)
