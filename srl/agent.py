@@ -146,15 +146,11 @@ class DrQV2Agent:
         return action[0].float().cpu().numpy()
 
     @torch.no_grad()
-    def latent(self, obs: np.ndarray) -> Tensor:
-        """z (1, feature_dim) of one observation: what the belief head reads."""
-        return self._encode(torch.as_tensor(obs, device=self.device).unsqueeze(0))
-
     def belief_input(self, obs: np.ndarray, state: np.ndarray | None) -> Tensor:
         """What the belief reads of one step, (1, ·): the env's `state` with state_dim, else z of obs."""
         if self.state_dim:
             return torch.as_tensor(state, device=self.device).unsqueeze(0)
-        return self.latent(obs)
+        return self._encode(torch.as_tensor(obs, device=self.device).unsqueeze(0))
 
     def update(self, batch: dict[str, Tensor], step: int, log: bool = False) -> dict[str, float]:
         """One DrQ-v2 update (critic + aux, dynamics, actor, target); metrics only when `log`."""
@@ -182,7 +178,7 @@ class DrQV2Agent:
             h = self.encoder(obs)
             with torch.no_grad():
                 h_next = self.encoder(next_obs)
-                target_q = reward + discount * self.next_value(h_next, std, step, next_context)
+                target_q = reward + discount * self.next_value(h_next, std, next_context)
             z = self.critic.trunk(h)
             q1, q2 = self.critic.heads(z, action, context)
             critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
@@ -240,7 +236,7 @@ class DrQV2Agent:
                 metrics.update({f"belief/{k}": float(v.detach()) for k, v in belief.metrics.items()})
         return metrics
 
-    def next_value(self, h_next: Tensor, std: float, step: int, context: Tensor | None = None) -> Tensor:
+    def next_value(self, h_next: Tensor, std: float, context: Tensor | None = None) -> Tensor:
         """Bootstrap value of s_{t+n} (no grad): min of the target critics at a' ~ π(s_{t+n}). DrM mixes in V."""
         next_action = self.actor(h_next, std, context).sample(clip=self.cfg.stddev_clip)
         target_q1, target_q2 = self.critic_target(h_next, next_action, context)

@@ -61,7 +61,7 @@ def load_checkpoint(path: Path) -> dict:
 def rng_state() -> dict:
     """Python, numpy and torch RNG states as tensors and lists (no pickled objects)."""
     py_version, py_state, py_gauss = random.getstate()
-    np_name, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
+    _, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
     return {"python": [py_version, list(py_state), py_gauss],
             "numpy": {"keys": torch.from_numpy(np_keys.astype(np.int64)), "pos": int(np_pos),
                       "has_gauss": int(np_has_gauss), "gauss": float(np_gauss)},

@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from srl.agent import DrQV2Agent, linear_schedule
+from srl.agent import DrQV2Agent, linear_schedule, make_adam
 from srl.config import DrMConfig, DynamicsConfig, TaskConfig
 from srl.nets import MLP, orthogonal_init, trunk, with_context
 
@@ -99,7 +99,7 @@ class DrMAgent(DrQV2Agent):
                          imagine_cfg, state_dim)
         self.value = ValueNetwork(self.encoder.repr_dim, cfg.feature_dim, cfg.hidden_dim,
                                   self.context_dim).to(device)
-        self.value_opt = torch.optim.Adam(self.value.parameters(), lr=cfg.lr)
+        self.value_opt = make_adam(self.value.parameters(), cfg.lr)
         self.dormant = 1.0  # β before the first measurement: fully dormant, so maximal σ and λ ≈ 0 (as DrM)
         self.awaken_step: int | None = None  # first step after num_expl_steps with β < target_dormant_ratio
         self.updates = 0  # sets the dormant-ratio cadence
@@ -129,11 +129,11 @@ class DrMAgent(DrQV2Agent):
         cfg = self.cfg
         return min(max(1.0 - cfg.perturb_rate * self.dormant, cfg.min_perturb_factor), cfg.max_perturb_factor)
 
-    def next_value(self, h_next: Tensor, std: float, step: int, context: Tensor | None = None) -> Tensor:
+    def next_value(self, h_next: Tensor, std: float, context: Tensor | None = None) -> Tensor:
         """λ·V(s') + (1 − λ)·min Q'(s', π(s'))."""
         lam = self.target_mix()
         return (lam * self.value(h_next, context).float()
-                + (1.0 - lam) * super().next_value(h_next, std, step, context))
+                + (1.0 - lam) * super().next_value(h_next, std, context))
 
     def set_dormant_ratio(self, beta: float, step: int) -> None:
         """Record a measured β; the first β below target after the uniform-exploration phase awakens the schedule."""

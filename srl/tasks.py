@@ -112,10 +112,10 @@ class CheetahVelocity(TaskFamily):
     def __init__(self, train: Sequence[Interval] = ((0.0, 0.5), (3.0, 3.5)), test: Sequence[Interval] = ((0.5, 3.0),),
                  pool_size: int = 100, seed: int = 0) -> None:
         _check_intervals(train, test)
-        self.name, self.intervals = "dmc/cheetah_vel", {"train": tuple(train), "test": tuple(test)}
+        self.name, intervals = "dmc/cheetah_vel", {"train": tuple(train), "test": tuple(test)}
         rng = np.random.default_rng(seed)
         self._pools = {split: self._pool(split, [{"velocity": float(v)} for v in
-                                                 uniform_union(self.intervals[split], pool_size, rng)])
+                                                 uniform_union(intervals[split], pool_size, rng)])
                        for split in SPLITS}
 
     @staticmethod
@@ -134,12 +134,11 @@ class ReacherGoal(TaskFamily):
         for low, high in (*train, *test):
             if not 0.0 <= low < high <= 2 * math.pi:
                 raise ValueError(f"angle interval [{low}, {high}) must lie in [0, 2π)")
-        self.name, self.radius = "dmc/reacher_goal", radius
-        self.intervals = {"train": tuple(train), "test": tuple(test)}
+        self.name, intervals = "dmc/reacher_goal", {"train": tuple(train), "test": tuple(test)}
         rng = np.random.default_rng(seed)
         self._pools = {split: self._pool(split, [
             {"angle": float(a), "target": (radius * math.cos(a), radius * math.sin(a))}
-            for a in uniform_union(self.intervals[split], pool_size, rng)]) for split in SPLITS}
+            for a in uniform_union(intervals[split], pool_size, rng)]) for split in SPLITS}
 
 
 class MetaWorldTasks(TaskFamily):

@@ -175,9 +175,9 @@ def test_next_value_mixes_v_and_target_q():
     h = agent.encoder(tiny_batch()["next_obs"]).detach()
     with torch.no_grad():
         torch.manual_seed(3)
-        mixed = agent.next_value(h, 0.5, 0)
+        mixed = agent.next_value(h, 0.5)
         torch.manual_seed(3)
-        q = DrQV2Agent.next_value(agent, h, 0.5, 0)
+        q = DrQV2Agent.next_value(agent, h, 0.5)
         v = agent.value(h)
     assert 0.0 < lam < 0.6
     torch.testing.assert_close(mixed, lam * v + (1 - lam) * q)

@@ -120,10 +120,9 @@ def test_gridworld_reward_goal_and_termination():
     assert (r, term, info["success"], env.pos) == (0.0, False, False, (0, 1))
     _, r, term, trunc, info = env.step(right)
     assert (r, term, trunc, info["success"], info["discount"]) == (1.0, True, False, True, 0.0)
-    penalised = grid(3, goals=[(2, 2)], step_penalty=0.1, terminate_on_goal=False)
+    penalised = grid(3, goals=[(0, 2)], step_penalty=0.1, terminate_on_goal=False)
     penalised.reset(seed=0)
     assert penalised.step(right)[1] == pytest.approx(-0.1)
-    penalised.set_goal((0, 2))
     assert penalised.step(right)[1:3] == (1.0, False)  # goal reached, no termination
 
 
@@ -131,7 +130,7 @@ def test_gridworld_frames_show_agent_not_goal():
     env = grid(5, goals=[(4, 4)])
     a, _ = env.reset(seed=0)
     assert a.shape == (3, 84, 84) and a.dtype == np.uint8
-    env.set_goal((2, 2))
+    env.set_task({"goal": (2, 2)})
     b, _ = env.reset(seed=0)
     assert np.array_equal(a, b)  # the goal is invisible
     c = env.step(np.array([0.0, -1.0], np.float32))[0]  # down
@@ -178,7 +177,7 @@ def test_gridworld_repeats_each_move_action_repeat_times():
 
 def test_gridworld_varibad_reward_mode():
     env = make_env(TaskConfig(**{**task_preset("gridworld/5"), "reward_mode": "varibad"}), RenderConfig(), seed=0)
-    env.unwrapped.set_goal((0, 1))
+    env.unwrapped.set_task({"goal": (0, 1)})
     env.reset(seed=0)
     rewards = [env.step(np.array([0.0, 0.0], np.float32))[1]]  # stay on the start cell
     for _ in range(3):  # onto the goal, then stay: it pays every step and the episode goes on
@@ -203,4 +202,4 @@ def test_frame_stack_newest_last_and_first_repeated():
 
 def test_gridworld_bad_goal():
     with pytest.raises(ValueError, match="outside"):
-        grid(3).set_goal((3, 0))
+        grid(3).set_task({"goal": (3, 0)})

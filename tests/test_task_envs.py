@@ -45,7 +45,7 @@ def test_gridworld_set_task_reward_exactly_at_goal():
     family = make_family("gridworld/5")
     for task in family.tasks("train")[:3] + family.tasks("test")[:2]:
         goal = task.params["goal"]
-        env.set_task({**task.params, "terminate_on_goal": False})  # FrameStack passes it to the PixelEnv
+        env.unwrapped.set_task({**task.params, "terminate_on_goal": False})
         env.reset(seed=1)
         assert env.unwrapped.goal == goal
         visits = 0
@@ -125,7 +125,7 @@ def test_cheetah_vel_reward_is_minus_speed_error():
     rng = np.random.default_rng(0)
     for target in (0.2, 3.2):
         before = pixel.velocity
-        env.set_task({"velocity": target})
+        env.unwrapped.set_task({"velocity": target})
         assert pixel.velocity == before  # not before the next reset
         env.reset(seed=2)
         assert pixel.velocity == target
@@ -145,12 +145,12 @@ def test_cheetah_vel_reward_is_minus_speed_error():
     # the same start (seeded reset) and actions give different rewards for different targets
     returns = []
     for target in (0.0, 2.0):
-        env.set_task({"velocity": target})
+        env.unwrapped.set_task({"velocity": target})
         env.reset(seed=3)
         returns.append(sum(env.step(np.full(6, 0.5, np.float32))[1] for _ in range(5)))
     assert abs(returns[0] - returns[1]) > 1.0
     with pytest.raises(ValueError, match="velocity"):
-        env.set_task({"goal": (0, 0)})
+        env.unwrapped.set_task({"goal": (0, 0)})
     env.close()
 
 
@@ -165,7 +165,7 @@ def test_reacher_goal_target_reward_and_hidden():
     a_task, b_task = family.tasks("train")[0], family.tasks("test")[0]
     frames = []
     for task in (a_task, b_task):
-        env.set_task(task.params)
+        env.unwrapped.set_task(task.params)
         frame, _ = env.reset(seed=5)  # same seed: same random arm pose
         frames.append(frame)
         assert physics.named.model.geom_pos["target", :2] == pytest.approx(task.params["target"])
@@ -187,7 +187,7 @@ def test_reacher_goal_target_reward_and_hidden():
     assert radii == pytest.approx(0.05 + 0.01)  # reacher_easy's target size
     env.reset(seed=0)
     finger = pose([0.7, -1.1])
-    env.set_task({"angle": 0.0, "target": tuple(finger)})  # the finger's spot at this pose
+    env.unwrapped.set_task({"angle": 0.0, "target": tuple(finger)})  # the finger's spot at this pose
     env.reset(seed=0)
     assert physics.named.model.geom_pos["target", :2] == pytest.approx(finger)
     pose([0.7, -1.1])
@@ -200,7 +200,7 @@ def test_reacher_goal_target_reward_and_hidden():
     pose([2.5, 1.0])
     assert env.step(np.zeros(2, np.float32))[1] == 0.0
     with pytest.raises(ValueError, match="target"):
-        env.set_task({"angle": 1.0})
+        env.unwrapped.set_task({"angle": 1.0})
     env.close()
 
 
@@ -215,7 +215,7 @@ def test_metaworld_ml1_variations_and_ml10_switch():
     family = make_family("metaworld/ml1-reach", seed=0)
     targets, frames = [], []
     for task in (family.tasks("train")[0], family.tasks("train")[1], family.tasks("test")[0]):
-        env.set_task(task.params)
+        env.unwrapped.set_task(task.params)
         obs, _ = env.reset(seed=0)
         assert obs.shape == (6, 32, 32)
         rand_vec = pickle.loads(mw.resolve(task.params).data)["rand_vec"]
@@ -225,7 +225,7 @@ def test_metaworld_ml1_variations_and_ml10_switch():
     assert np.linalg.norm(targets[0] - targets[1]) > 1e-3 and np.linalg.norm(targets[0] - targets[2]) > 1e-3
     assert all(f.shape == (6, 32, 32) and f.dtype == np.uint8 for f in frames)
     with pytest.raises(ValueError, match="variation"):
-        env.set_task({**family.tasks("train")[0].params, "variation": 50})
+        env.unwrapped.set_task({**family.tasks("train")[0].params, "variation": 50})
     env.close()
 
     # ML10: a different env class per task; the env is rebuilt at reset and the old one's renderer closed
@@ -238,7 +238,7 @@ def test_metaworld_ml1_variations_and_ml10_switch():
     old.close = lambda: (closed.append(True), old_close())
     ml10 = make_family("metaworld/ml10", seed=0)
     push = next(t for t in ml10.tasks("train") if t.params["env_name"] == "push-v3" and t.params["variation"] == 3)
-    env.set_task(push.params)
+    env.unwrapped.set_task(push.params)
     assert pixel._env is old  # not before the next reset
     frame, _ = env.reset(seed=0)
     assert closed and pixel._env is not old and type(pixel._env).__name__ == "SawyerPushEnvV3"
@@ -246,7 +246,7 @@ def test_metaworld_ml1_variations_and_ml10_switch():
     np.testing.assert_allclose(pixel._env._target_pos[:2], rand_vec[-3:-1])  # push sets the goal's height itself
     assert frame.shape == (3, 32, 32) and env.step(np.zeros(4, np.float32))[0].shape == (3, 32, 32)
     test_task = ml10.tasks("test")[0]
-    env.set_task(test_task.params)
+    env.unwrapped.set_task(test_task.params)
     env.reset()
     assert type(pixel._env).__name__ == "SawyerDrawerOpenEnvV3"
     assert mw.benchmark.cache_info().misses <= 2  # ML1(reach) and ML10 built once each

@@ -61,13 +61,6 @@ class GridWorld(PixelEnv):
             raise ValueError(f"goal {cell} is outside the {self.size}x{self.size} grid")
         return cell
 
-    def set_goal(self, cell: Cell | None) -> None:
-        """Fix the goal for this and later episodes, from now on (mid-episode too); None samples from `goals` again."""
-        if cell is not None:
-            cell = self._cell(cell)
-            self.goal = cell
-        self._fixed_goal = cell
-
     def set_task(self, params: dict) -> None:
         """A srl.tasks.GridGoals task: {"goal": (row, col)}, fixed from the next reset() on (every later episode).
 

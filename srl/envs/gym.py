@@ -42,7 +42,7 @@ class GymEnv(PixelEnv):
 
     def _sim_step(self, action: np.ndarray) -> tuple[float, bool, bool, float]:
         scaled = self._low + (action + 1.0) * 0.5 * (self._high - self._low)
-        _, reward, terminated, _, info = self._env.step(scaled.astype(self._env.action_space.dtype))
+        _, reward, terminated, _, _ = self._env.step(scaled.astype(self._env.action_space.dtype))
         return float(reward), bool(terminated), False, 1.0
 
     def _render(self) -> np.ndarray:

@@ -106,7 +106,6 @@ class MetaWorldTaskEnv(MetaWorldEnv):
         self._sparse = task.reward_mode == "sparse"
         self._env_seed = seed
         self._pending: dict[str, Any] | None = default_params(task.name)
-        self.task_params: dict[str, Any] | None = None  # the task in effect (set at reset)
         # Build the default task's env class now (action space, GL context); its benchmark only at the first reset.
         self._env = self._build(metaworld.ALL_V3_ENVIRONMENTS[self._pending["env_name"]])
         # Stepping, rendering and closing are MetaWorldEnv's; the construction is not (a benchmark's env class).
@@ -136,7 +135,7 @@ class MetaWorldTaskEnv(MetaWorldEnv):
                 self._env.close()  # frees its renderer and GL context
                 self._env = self._build(cls)
             self._env.set_task(task)
-            self.task_params, self._pending = self._pending, None
+            self._pending = None
         if seed is not None:
             self._env_seed = seed
             self._env.seed(seed)

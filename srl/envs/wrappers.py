@@ -31,7 +31,3 @@ class FrameStack(gym.Wrapper):
         frame, reward, terminated, truncated, info = self.env.step(action)
         self._frames.append(frame)
         return self._obs(), reward, terminated, truncated, info
-
-    def set_task(self, params: dict) -> None:
-        """PixelEnv.set_task of the wrapped env (takes effect at the next reset)."""
-        self.env.unwrapped.set_task(params)
