@@ -269,8 +269,10 @@ def register_configs(extra_tasks: tuple[str, ...] = ()) -> None:
     cs.store(name="train_schema", node=TrainConfig)
     for name, schema in AGENT_SCHEMAS.items():
         cs.store(group="agent", name=f"{name}_schema", node=schema)
-    losses.register_configs(cs)
-    belief.register_configs(cs)
+    # Each group entry's schema is `<group>/<name>_schema`, the first default of cfgs/<group>/<name>.yaml.
+    for group, registry in (("aux", losses.REGISTRY), ("belief", belief.REGISTRY), ("imagine", belief.IMAGINERS)):
+        for name, (schema, _) in registry.items():
+            cs.store(group=group, name=f"{name}_schema", node=schema)
     for name in dict.fromkeys([*task_names(), *extra_tasks]):
         suite, task = name.split("/", 1)
         node, agent = TaskConfig(**task_preset(name)), agent_preset(name)
@@ -278,6 +280,24 @@ def register_configs(extra_tasks: tuple[str, ...] = ()) -> None:
             cs.store(group=f"task/{suite}", name=task, node={"task": node, "agent": agent}, package="_global_")
         else:
             cs.store(group=f"task/{suite}", name=task, node=node)
+
+
+def group_config(cfg: Any, registry: dict[str, tuple[type, Any]], group: str) -> tuple[Any, Any]:
+    """(cfg as its validated schema dataclass, what `registry` builds for cfg.name); cfg: dataclass, DictConfig or dict."""
+    from dataclasses import is_dataclass
+
+    from omegaconf import OmegaConf
+
+    name = cfg["name"] if isinstance(cfg, dict) else cfg.name
+    if name not in registry:
+        raise ValueError(f"unknown {group} {name!r}: expected one of {', '.join(registry)}.")
+    schema, built = registry[name]
+    if isinstance(cfg, DictConfig):
+        cfg = OmegaConf.to_container(cfg, resolve=True)
+    if not isinstance(cfg, schema):
+        # Building the dataclass runs __post_init__, which structured DictConfigs skip.
+        cfg = schema(**(vars(cfg) if is_dataclass(cfg) else cfg))
+    return cfg, built
 
 
 def config_from_yaml(text: str) -> TrainConfig:

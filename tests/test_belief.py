@@ -5,17 +5,17 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
-from hydra.core.config_store import ConfigStore
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 from srl.belief import (IMAGINERS, REGISTRY, BeliefConfig, GMMConfig, LDMConfig, RunningNorm, Transitions,
-                        make_belief, make_imaginer, register_configs)
+                        make_belief, make_imaginer)
 from srl.belief.gmm import kl_to_uniform, occupancy_coefficients
 from srl.belief.imagine import ImagineConfig
 import srl.belief.ldm as ldm_module
 from srl.belief.ldm import ldm_weights
 from srl.belief.sdvt import sdvt_compositions
+from srl.config import register_configs
 
 D, A = 6, 2
 CFG_DIR = Path(__file__).resolve().parents[1] / "cfgs"
@@ -391,7 +391,7 @@ def test_config_validation_and_unknown_names():
 
 @pytest.fixture(scope="module")
 def hydra_group():
-    register_configs(ConfigStore.instance())
+    register_configs()
     with initialize_config_dir(config_dir=str(CFG_DIR), version_base="1.3"):
         yield lambda group, *overrides: compose(config_name=None, overrides=list(overrides))[group]
 

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from srl.losses import REGISTRY as LOSSES
+
 ROOT = Path(__file__).resolve().parents[1]
 # A gridworld at 32x32 keeps every update cheap; the CLI paths are the same as for a full run.
 TINY = ["task=gridworld/5", "task.image_size=32", "agent.batch_size=16", "agent.num_seed_frames=100",
@@ -242,7 +244,7 @@ def test_train_smoke_per_suite(tmp_path, task, frames):
     assert "Traceback" not in result.stderr
 
 
-@pytest.mark.parametrize("aux", ["none", "srl", "dbc", "mico", "simsr", "srl aux.target=ema aux.rollout=data"])
+@pytest.mark.parametrize("aux", [*LOSSES, "srl aux.target=ema aux.rollout=data"])  # a new loss is run too
 def test_train_smoke_per_loss(tmp_path, aux):
     run_dir = tmp_path / "r"
     result = run("train.py", *TINY, *f"aux={aux}".split(), "num_train_frames=200", "eval_every_frames=200",

@@ -5,11 +5,11 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
-from hydra.core.config_store import ConfigStore
 from hydra.errors import ConfigCompositionException
 from torch import nn
 
-from srl.losses import REGISTRY, AuxConfig, AuxContext, latent_diagnostics, make_aux, register_configs
+from srl.losses import REGISTRY, AuxConfig, AuxContext, latent_diagnostics, make_aux
+from srl.config import register_configs
 from srl.losses.dbc import DBCConfig
 from srl.losses.distances import gaussian_w2
 from srl.losses.srl import SRLConfig
@@ -100,7 +100,7 @@ def test_none_adds_nothing():
 
 @pytest.fixture(scope="module")
 def hydra_aux():
-    register_configs(ConfigStore.instance())
+    register_configs()
     with initialize_config_dir(config_dir=str(CFG_DIR), version_base="1.3"):
         yield lambda *overrides: compose(config_name=None, overrides=list(overrides)).aux
 

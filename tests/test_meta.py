@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from srl.belief import ImagineConfig, make_learner
+from srl.belief import IMAGINERS, ImagineConfig, make_learner
+from srl.belief import REGISTRY as BELIEF_HEADS
 from srl.belief.imagine import Imaginer
 from srl.belief.learner import BeliefLearner
 from srl.replay import ReplayBuffer
@@ -358,12 +359,20 @@ def test_meta_evaluation_repeats_meta_episodes_and_forwards_the_policy_mode():
     assert summary["tasks"] == 2 and summary["never_solved"] == 1 and summary["success"] == [0.5, 0.5]
 
 
-@pytest.mark.parametrize("heads", [["belief=gru"], ["belief=gru", "belief.decoder=false"], ["belief=set"],
-                                   ["belief=gmm", "belief.n_subtasks=4"], ["belief=gru", "imagine=ldm"],
-                                   ["belief=gmm", "belief.n_subtasks=4", "imagine=sdvt"],
-                                   ["agent=drm", "belief=gru", "agent.dormant_every=2"],
-                                   ["belief=gru", "imagine=ldm", "imagine.collect=0.5", "belief.input=state"]],
-                         ids=["gru", "rl2", "set", "gmm", "gru-ldm", "gmm-sdvt", "drm-gru", "gru-ldm-state"])
+HEAD_RUNS = {"gru": ["belief=gru"], "rl2": ["belief=gru", "belief.decoder=false"], "set": ["belief=set"],
+             "gmm": ["belief=gmm", "belief.n_subtasks=4"], "gru-ldm": ["belief=gru", "imagine=ldm"],
+             "gmm-sdvt": ["belief=gmm", "belief.n_subtasks=4", "imagine=sdvt"],
+             "drm-gru": ["agent=drm", "belief=gru", "agent.dormant_every=2"],
+             "gru-ldm-state": ["belief=gru", "imagine=ldm", "imagine.collect=0.5", "belief.input=state"]}
+
+
+def test_every_registered_head_and_imaginer_has_a_training_run():
+    named = {arg.partition("=")[2] for run in HEAD_RUNS.values() for arg in run
+             if arg.startswith(("belief=", "imagine="))}
+    assert (set(BELIEF_HEADS) | set(IMAGINERS)) - {"none"} <= named, "add a run of the new entry to HEAD_RUNS"
+
+
+@pytest.mark.parametrize("heads", HEAD_RUNS.values(), ids=HEAD_RUNS.keys())
 def test_each_head_trains_and_evaluates_per_rollout(tmp_path, heads):
     run_dir = tmp_path / "run"
     result = run(str(ROOT / "train.py"), *TINY, *heads, f"hydra.run.dir={run_dir}", cwd=tmp_path)

@@ -4,11 +4,7 @@ Adding a head or an imaginer = one file + one cfgs yaml + one line in its regist
 """
 from __future__ import annotations
 
-from dataclasses import is_dataclass
 from typing import Any
-
-from hydra.core.config_store import ConfigStore
-from omegaconf import DictConfig, OmegaConf
 
 from srl.belief.base import Belief, BeliefConfig, BeliefHead, Transitions
 from srl.belief.decoder import RewardDecoder
@@ -20,6 +16,7 @@ from srl.belief.ldm import LDMConfig, LDMImaginer
 from srl.belief.normalize import RunningNorm
 from srl.belief.sdvt import SDVTImaginer
 from srl.belief.set import SetBelief
+from srl.config import group_config
 
 # None: the group's `none` entry builds nothing, so the agent runs without a belief / imaginary tasks.
 REGISTRY: dict[str, tuple[type[BeliefConfig], type[BeliefHead] | None]] = {
@@ -36,29 +33,9 @@ IMAGINERS: dict[str, tuple[type[ImagineConfig], type[Imaginer] | None]] = {
 P_DROP = {"gridworld": 0.7}  # decoder input dropout by suite when belief.p_drop is null; others 0.5 (LDM)
 
 
-def register_configs(cs: ConfigStore) -> None:
-    """Store `belief/<name>_schema` and `imagine/<name>_schema`, the first defaults of their yaml files."""
-    for group, registry in (("belief", REGISTRY), ("imagine", IMAGINERS)):
-        for name, (config_cls, _) in registry.items():
-            cs.store(group=group, name=f"{name}_schema", node=config_cls)
-
-
-def _typed(cfg: Any, registry: dict[str, tuple[type, Any]], group: str) -> tuple[Any, Any]:
-    name = cfg["name"] if isinstance(cfg, dict) else cfg.name
-    if name not in registry:
-        raise ValueError(f"unknown {group} {name!r}: expected one of {', '.join(registry)}.")
-    config_cls, built = registry[name]
-    if isinstance(cfg, DictConfig):
-        cfg = OmegaConf.to_container(cfg, resolve=True)
-    if not isinstance(cfg, config_cls):
-        # Building the dataclass runs __post_init__, which structured DictConfigs skip.
-        cfg = config_cls(**(vars(cfg) if is_dataclass(cfg) else cfg))
-    return cfg, built
-
-
 def make_belief(cfg: Any, latent_dim: int, action_dim: int, suite: str) -> BeliefHead | None:
     """The head named cfg.name (None for `none`); suite picks the decoder dropout when cfg.p_drop is null."""
-    cfg, head_cls = _typed(cfg, REGISTRY, "belief")
+    cfg, head_cls = group_config(cfg, REGISTRY, "belief")
     if head_cls is None:
         return None
     p_drop = cfg.p_drop if cfg.p_drop is not None else P_DROP.get(suite, 0.5)
@@ -67,7 +44,7 @@ def make_belief(cfg: Any, latent_dim: int, action_dim: int, suite: str) -> Belie
 
 def make_imaginer(cfg: Any, head: BeliefHead | None) -> Imaginer | None:
     """The imaginer named cfg.name (None for `none`); it needs a head with a decoder."""
-    cfg, imaginer_cls = _typed(cfg, IMAGINERS, "imagine")
+    cfg, imaginer_cls = group_config(cfg, IMAGINERS, "imagine")
     if imaginer_cls is None:
         return None
     if head is None:
@@ -85,4 +62,4 @@ def make_learner(belief_cfg: Any, imagine_cfg: Any, latent_dim: int, action_dim:
 
 __all__ = ["IMAGINERS", "REGISTRY", "Belief", "BeliefConfig", "BeliefHead", "BeliefLearner", "GMMConfig",
            "ImagineConfig", "Imaginer", "LDMConfig", "PolicyContext", "RewardDecoder", "RunningNorm", "Transitions",
-           "imaginary_rewards", "make_belief", "make_imaginer", "make_learner", "register_configs"]
+           "imaginary_rewards", "make_belief", "make_imaginer", "make_learner"]
