@@ -145,6 +145,23 @@ def test_adroit_presets_and_sparse(name, steps):
     sparse.close()
 
 
+def test_each_env_draws_in_its_own_gl_context():
+    """Gymnasium-MuJoCo envs beside other envs, and after one closes: their frames stay theirs (not another's or
+    blank), as a process that evaluates one suite while training another, or rebuilds an env, needs."""
+    pen = make_env(task("adroit/pen", episode_frames=8), RenderConfig(), seed=0)
+    actions = np.random.default_rng(0).uniform(-1, 1, (10, *pen.action_space.shape)).astype(np.float32)
+    alone = run_episode(pen, 1, actions)[0]
+    others = [make_env(task(name, episode_frames=8), RenderConfig(), seed=1)
+              for name in ("metaworld/reach", "dmc/walker_walk", "adroit/hammer")]
+    for env in others:
+        env.reset(seed=1)
+    others.pop().close()
+    beside = run_episode(pen, 1, actions)[0]
+    assert all(np.array_equal(a, b) for a, b in zip(alone, beside))
+    for env in [pen, *others]:
+        env.close()
+
+
 def test_gym_adapter_mujoco_builtin():
     env = make_env(task("gym/InvertedPendulum-v5", episode_frames=1000), RenderConfig(), seed=0)
     obs, _ = env.reset(seed=0)

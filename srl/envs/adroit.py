@@ -7,7 +7,7 @@ import numpy as np
 
 from srl.config import RenderConfig, TaskConfig
 from srl.envs.base import PixelEnv
-from srl.envs.mujoco_gym import open_viewer
+from srl.envs.mujoco_gym import open_viewer, render_frame
 
 gym.register_envs(gymnasium_robotics)
 
@@ -36,7 +36,7 @@ class AdroitEnv(PixelEnv):
         return float(reward), bool(terminated), bool(info["success"]), 1.0
 
     def _render(self) -> np.ndarray:
-        return self._env.render()
+        return render_frame(self._env)
 
     def _free(self) -> None:
         self._env.close()

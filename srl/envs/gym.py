@@ -7,7 +7,7 @@ import numpy as np
 
 from srl.config import RenderConfig, TaskConfig
 from srl.envs.base import PixelEnv
-from srl.envs.mujoco_gym import open_viewer
+from srl.envs.mujoco_gym import open_viewer, render_frame
 
 
 class GymEnv(PixelEnv):
@@ -33,7 +33,8 @@ class GymEnv(PixelEnv):
             self._env.close()
             raise ValueError(f"gym/{env_id} has unbounded actions; [-1, 1] cannot be rescaled to them.")
         self._size = size
-        if hasattr(self._env.unwrapped, "mujoco_renderer"):
+        self._mujoco = hasattr(self._env.unwrapped, "mujoco_renderer")
+        if self._mujoco:
             open_viewer(self._env, render.fast)
         super().__init__(space.shape[0], size, task.action_repeat, task.episode_frames, seed)
 
@@ -46,7 +47,7 @@ class GymEnv(PixelEnv):
         return float(reward), bool(terminated), False, 1.0
 
     def _render(self) -> np.ndarray:
-        frame = self._env.render()
+        frame = render_frame(self._env) if self._mujoco else self._env.render()
         if frame.shape[:2] != (self._size, self._size):
             frame = cv2.resize(frame, (self._size, self._size), interpolation=cv2.INTER_AREA)
         return frame

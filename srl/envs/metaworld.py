@@ -11,7 +11,7 @@ import numpy as np
 
 from srl.config import RenderConfig, TaskConfig
 from srl.envs.base import PixelEnv
-from srl.envs.mujoco_gym import open_viewer
+from srl.envs.mujoco_gym import open_viewer, render_frame
 
 
 def upright(frame: np.ndarray) -> np.ndarray:
@@ -46,7 +46,7 @@ class MetaWorldEnv(PixelEnv):
         return (float(success) if self._sparse else float(reward)), False, success, 1.0
 
     def _render(self) -> np.ndarray:
-        return upright(self._env.render())
+        return upright(render_frame(self._env))
 
     def _free(self) -> None:
         self._env.close()

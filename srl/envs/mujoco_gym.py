@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import gymnasium as gym
+import numpy as np
 
 from srl.envs.rendering import fast_scene, make_fast
 
@@ -15,3 +16,10 @@ def open_viewer(env: gym.Env, fast: bool) -> None:
     viewer = base.mujoco_renderer._get_viewer(render_mode="rgb_array")
     if fast:
         fast_scene(viewer.scn)
+
+
+def render_frame(env: gym.Env) -> np.ndarray:
+    """env.render() into env's own GL context. Gymnasium makes it current only while it holds several viewers, so
+    otherwise the frame is drawn in whichever context is current: another env's, or a closed one (all black)."""
+    env.unwrapped.mujoco_renderer.viewer.make_context_current()
+    return env.render()
