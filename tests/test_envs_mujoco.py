@@ -84,6 +84,25 @@ def test_dmc_standard_frames_equal_dm_controls_own_render():
     env.close()
 
 
+def test_quadruped_runs_and_escape_shows_each_episodes_terrain():
+    import mujoco
+
+    run = make_env(task("dmc/quadruped_run", episode_frames=4), RenderConfig(), seed=0)
+    check_episode(run, 2, 3)  # dm_control's quadruped calls np.in1d (gone in numpy 2.4)
+    run.close()
+    env = make_env(task("dmc/quadruped_escape", episode_frames=4, frame_stack=1), RenderConfig(), seed=0)
+    obs = env.reset(seed=3)[0].transpose(1, 2, 0)  # new terrain
+    unwrapped = env.unwrapped
+    model, renderer = unwrapped._env.physics.model, unwrapped._renderer
+    assert model.hfield_data.max() > 0
+    renderer._gl_context.make_current()
+    mujoco.mjr_uploadHField(model.ptr, renderer._mjr_context, 0)
+    np.testing.assert_array_equal(obs, unwrapped._render())  # the episode's terrain was drawn already
+    # dm_control's own render: no rangefinder cones either.
+    np.testing.assert_array_equal(obs, unwrapped._env.physics.render(84, 84, camera_id=2))
+    env.close()
+
+
 def test_metaworld_episode_orientation_and_sparse_reward():
     env = make_env(task("metaworld/pick-place", episode_frames=12), RenderConfig(), seed=0)
     frames, rewards, infos, actions = check_episode(env, 6, 3)

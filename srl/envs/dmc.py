@@ -43,6 +43,8 @@ class DMCEnv(PixelEnv):
         self._renderer = mujoco.Renderer(physics.model.ptr, task.image_size, task.image_size)
         if render.fast:
             fast_scene(self._renderer.scene)
+        self._scene_option = mujoco.MjvOption()
+        self._scene_option.flags[mujoco.mjtVisFlag.mjVIS_RANGEFINDER] = False  # as dm_control renders (quadruped)
         self._buffer = np.empty((task.image_size, task.image_size, 3), np.uint8)
         super().__init__(spec.shape[0], task.image_size, task.action_repeat, task.episode_frames, seed)
 
@@ -50,6 +52,11 @@ class DMCEnv(PixelEnv):
         if seed is not None:
             self._env.task._random = np.random.RandomState(seed)
         self._env.reset()
+        model = self._env.physics.model
+        if model.nhfield:  # quadruped_escape draws new terrain per episode; dm_control uploads it to its own context
+            self._renderer._gl_context.make_current()
+            for i in range(model.nhfield):
+                mujoco.mjr_uploadHField(model.ptr, self._renderer._mjr_context, i)
 
     def _sim_step(self, action: np.ndarray) -> tuple[float, bool, bool, float]:
         scaled = self._low + (action + 1.0) * 0.5 * (self._high - self._low)
@@ -62,7 +69,7 @@ class DMCEnv(PixelEnv):
         return self._env.physics.get_state().astype(np.float32)
 
     def _render(self) -> np.ndarray:
-        self._renderer.update_scene(self._env.physics.data.ptr, camera=self._camera)
+        self._renderer.update_scene(self._env.physics.data.ptr, camera=self._camera, scene_option=self._scene_option)
         return self._renderer.render(out=self._buffer)
 
     def _free(self) -> None:
