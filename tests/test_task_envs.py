@@ -285,3 +285,14 @@ def test_unknown_names_and_tasks_without_parameters():
     with pytest.raises(ValueError, match=r"task dmc/cartpole_balance has no task parameters.*metaworld/ml10"):
         env.unwrapped.set_task({"velocity": 1.0})
     env.close()
+
+
+def test_metaworld_task_envs_hide_the_goal_marker():
+    env = small("metaworld/ml1-pick-place")
+    obs = env.reset(seed=0)[0][-3:]
+    raw = env.unwrapped._env
+    goal = raw.model.site("goal").id
+    assert raw.model.site_rgba[goal, 3] == 0
+    raw.model.site_rgba[goal, 3] = 1.0
+    assert not np.array_equal(obs, env.unwrapped._render().transpose(2, 0, 1))  # where the marker would show
+    env.close()

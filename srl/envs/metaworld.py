@@ -7,6 +7,7 @@ from typing import Any
 
 import gymnasium as gym
 import metaworld  # noqa: F401  (registers the Meta-World/* ids)
+import mujoco
 import numpy as np
 
 from srl.config import RenderConfig, TaskConfig
@@ -92,7 +93,7 @@ def default_params(name: str) -> dict[str, Any]:
 
 class MetaWorldTaskEnv(MetaWorldEnv):
     """`metaworld/ml1-<task>` / `metaworld/ml10`: one raw Meta-World v3 env set to a benchmark task (goal hidden
-    from the state, as in ML1/ML10; the pixels show what the scene shows). Rendering as MetaWorldEnv: the
+    from the state, as in ML1/ML10, and its marker sites from the pixels). Rendering as MetaWorldEnv: the
     task's camera (corner2), rotated upright, image_size square.
 
     set_task(params) takes effect at the next reset(): the benchmark is built (cached per process), and where the
@@ -118,6 +119,10 @@ class MetaWorldTaskEnv(MetaWorldEnv):
         # SawyerXYZEnv raises once curr_path_length passes max_path_length (500): allow longer episodes.
         env.max_path_length = max(self._episode_frames, env.max_path_length)
         env.seed(self._env_seed)
+        # ML1/ML10 hide the goal from the state: hide its marker sites from the pixels too (objects still show).
+        for i in range(env.model.nsite):
+            if "goal" in (mujoco.mj_id2name(env.model, mujoco.mjtObj.mjOBJ_SITE, i) or ""):
+                env.model.site_rgba[i, 3] = 0.0
         open_viewer(env, self._fast)
         return env
 
