@@ -243,7 +243,8 @@ def _train(tmp: str, overrides: list[str]) -> list[dict]:
     cmd = [sys.executable, str(ROOT / "train.py"), "num_eval_episodes=0", "save_video=false", "replay.save=false",
            f"hydra.run.dir={tmp}/run", *overrides]
     subprocess.run(cmd, check=True, capture_output=True, text=True)
-    return list(csv.DictReader(open(f"{tmp}/run/train.csv")))
+    with open(f"{tmp}/run/train.csv", newline="") as f:
+        return list(csv.DictReader(f))
 
 
 def end_to_end_fps(task: str, frames: int, batch_size: int, precision: str, episode_frames: int | None = None,
