@@ -447,7 +447,7 @@ class ReplayBuffer:
         return episode
 
     # Housekeeping for the trainer, the one owner of a run's replay directory (never call it on a directory another
-    # process is writing). Added for reliability: crashes left these files behind.
+    # process is writing). A crash leaves these files behind, outside the buffer, and nothing else removes them.
     def remove_temporary_files(self) -> None:
         """Delete the temporary files of episode writes a crash interrupted (never complete episodes)."""
         for path in self.save_dir.glob("*.tmp"):

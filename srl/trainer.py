@@ -98,11 +98,8 @@ def _flatten(tree: dict, prefix: str = "") -> dict[str, object]:
 
 
 def load_agent_state(agent: DrQV2Agent, payload: dict, config_yaml: str, path: Path) -> None:
-    """Load a checkpoint's weights, refusing one of another architecture with the differing tensors named.
-
-    (Reliability fix: a checkpoint with e.g. another agent.hidden_dim used to fail with torch's raw size-mismatch
-    RuntimeError and a traceback.)
-    """
+    """Load a checkpoint's weights; one of another architecture (e.g. another agent.hidden_dim) is refused by a
+    CheckpointError naming the differing tensors, not torch's raw size-mismatch RuntimeError and a traceback."""
     state = payload["agent"]
     mine = {name: module.state_dict() for name, module in agent.modules().items()}
     theirs = state.get("modules", {})
@@ -165,7 +162,7 @@ class Trainer:
         self.elapsed = 0.0  # training seconds before this process (resumed runs)
         self.last_eval_step = -1
         self.env_faults = self.env_faults_in_a_row = 0
-        # Reliability fix: temporary files of writes a crash interrupted were left behind (replay ones piled up).
+        # Writes a crash interrupted leave temporary files behind, which would pile up (replay ones above all).
         # A complete .checkpoint.pt.new not yet rotated in is dropped too: the run resumes from the rotated ones.
         for stale in run_dir.glob(f".*{CHECKPOINT}.new*"):
             stale.unlink(missing_ok=True)
@@ -174,11 +171,11 @@ class Trainer:
         if checkpoint is not None:
             self._resume(checkpoint)
         elif self.replay.save_dir is not None:
-            # Reliability fix: a run killed before its first checkpoint restarts from step 0, so the episodes it
-            # saved are dropped (as its log rows are below) instead of lingering outside the buffer.
+            # A run killed before its first checkpoint restarts from step 0, so the episodes it saved are dropped
+            # (as its log rows are below) instead of lingering outside the buffer.
             self.replay.delete_saved_episodes()
-        # resume_frame -1 on a fresh start drops rows a run killed before its first checkpoint had logged (they
-        # used to be kept, so the restarted run duplicated eval frame 0 and episodes 1, 2, ...).
+        # resume_frame -1 on a fresh start drops rows a run killed before its first checkpoint had logged; kept,
+        # they would duplicate the restarted run's eval frame 0 and episodes 1, 2, ...
         self.logger = Logger(run_dir, OmegaConf.to_container(OmegaConf.create(config_yaml)), cfg.wandb,
                              resume_frame=self.frame if checkpoint is not None else -1)
         self.loader: ReplayLoader | None = None
@@ -224,8 +221,8 @@ class Trainer:
         self.meta_episode = int(payload.get("meta_episode", 0))
         if self.replay.save_dir is not None:
             self.replay.load()
-            # Reliability fix: episodes evicted just before a crash could delete them no longer fit; without this
-            # they stayed on disk forever, outside the buffer.
+            # Episodes evicted just before a crash could delete them no longer fit; without this they would stay on
+            # disk forever, outside the buffer.
             self.replay.delete_files_older_than_loaded()
             # Rollouts stored after the checkpoint keep their meta-episode ids: new ids start after them.
             self.meta_episode = max(self.meta_episode, self.replay.max_meta_id() + 1)
@@ -243,7 +240,7 @@ class Trainer:
         save_checkpoint(tmp, payload)
         if latest.exists() and not self._latest_is_torn:
             latest.replace(self.run_dir / PREVIOUS_CHECKPOINT)
-        # Reliability fix: a torn checkpoint.pt we resumed past is replaced, never rotated over the good
+        # A torn checkpoint.pt we resumed past is replaced, never rotated over the good
         # checkpoint.prev.pt (which would leave no usable fallback until the next save).
         tmp.replace(latest)
         self._latest_is_torn = False
@@ -281,7 +278,7 @@ class Trainer:
         total_frames = cfg.frames
         repeat = cfg.task.action_repeat
         seed_steps = cfg.agent.num_seed_frames // repeat
-        # At least one step: intervals shorter than action_repeat frames used to raise ZeroDivisionError.
+        # At least one step: an interval shorter than action_repeat frames would be 0 steps (ZeroDivisionError).
         eval_every = max(cfg.eval_every_frames // repeat, 1)
         ckpt_every = max(cfg.checkpoint_every_frames // repeat, 1)
         self.start_time = time.time()
@@ -385,11 +382,8 @@ class Trainer:
             self.close()
 
     def _recover_env(self, error: Exception) -> np.ndarray:
-        """Discard the partial episode, rebuild the environment and start a new episode; stop if it keeps failing.
-
-        Reliability fixes: the run stops at the MAX_ENV_FAULTS_IN_A_ROW-th failure in a row (it used to allow one
-        more), and a rebuild or reset that fails counts as one more fault instead of escaping as a traceback.
-        """
+        """Discard the partial episode, rebuild the env and start a new episode; stop at the MAX_ENV_FAULTS_IN_A_ROW-th
+        failure in a row (not one later). A failed rebuild or reset counts as one more fault."""
         self.replay.discard_episode()
         while True:
             self.env_faults += 1
@@ -412,7 +406,7 @@ class Trainer:
             try:
                 self.env = make_env(self.cfg.task, self.cfg.render, self.cfg.seed + 1000 * self.env_faults)
                 return self._begin_episode()
-            except Exception as rebuild_error:
+            except Exception as rebuild_error:  # one more fault (the next iteration) rather than a traceback
                 error = rebuild_error
 
     def _begin_episode(self, seed: int | None = None) -> np.ndarray:

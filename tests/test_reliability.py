@@ -299,7 +299,7 @@ def test_three_env_faults_in_a_row_stop_the_run(tmp_path, monkeypatch, capsys):
 
 
 def test_intervals_shorter_than_action_repeat(tmp_path):
-    """eval/checkpoint every 1 frame with action_repeat 2 used to divide by zero."""
+    """eval/checkpoint every 1 frame with action_repeat 2 must not divide by zero (0-step intervals)."""
     trainer = train(tmp_path / "r", "task.action_repeat=2", "eval_every_frames=1", "checkpoint_every_frames=1",
                     "num_train_frames=30")
     assert trainer.frame == 30 and (tmp_path / "r" / "checkpoint.pt").exists()
