@@ -38,13 +38,11 @@ def soft_update(net: nn.Module, target: nn.Module, tau: float) -> None:
 
 
 def keep_freed_memory() -> bool:
-    """Make glibc keep freed memory for reuse instead of unmapping it; True where applied (glibc only).
-
-    An update allocates and frees about a gigabyte of 20-65 MB activations. Above glibc's mmap threshold
-    (32 MiB at most) each one is a fresh mmap whose pages fault in one by one: 230k page faults per fp32
-    update, a quarter of its time (a third under bf16). From the heap they are reused already mapped. The cost:
-    memory freed at the top of the heap stays mapped up to 2 GiB, so RSS keeps its peak.
-    """
+    """Make glibc keep freed memory for reuse instead of unmapping it; True where applied (glibc only)."""
+    # An update allocates and frees about a gigabyte of 20-65 MB activations. Above glibc's mmap threshold (32 MiB at
+    # most) each one is a fresh mmap whose pages fault in one by one: 230k page faults per fp32 update, a quarter of
+    # its time (a third under bf16). From the heap they are reused already mapped. The cost: memory freed at the top
+    # of the heap stays mapped up to 2 GiB, so RSS keeps its peak.
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         return False
     libc = ctypes.CDLL(None)
@@ -105,11 +103,9 @@ class DrQV2Agent:
         self.skipped_updates = 0  # updates dropped because a loss or gradient was not finite
 
     def compile(self) -> None:
-        """torch.compile the actor's and critics' trunks and MLPs in place (state_dict keys unchanged).
-
-        Only these plain Sequentials: the encoder's fused oneDNN conv+ReLU is already one kernel per layer, and
-        the update calls trunk and heads separately, so compiling whole modules' forward would miss them.
-        """
+        """torch.compile the actor's and critics' trunks and MLPs in place (state_dict keys unchanged)."""
+        # Only these plain Sequentials: the encoder's fused oneDNN conv+ReLU is already one kernel per layer, and the
+        # update calls trunk and heads separately, so compiling whole modules' forward would miss them.
         for net in (self.actor.trunk, self.actor.policy, self.critic.trunk, self.critic.q1, self.critic.q2,
                     self.critic_target.trunk, self.critic_target.q1, self.critic_target.q2):
             net.compile()
@@ -133,10 +129,7 @@ class DrQV2Agent:
     def act(self, obs: np.ndarray, step: int, eval_mode: bool, context: Tensor | None = None,
             sample: bool = False) -> np.ndarray:
         """Policy mean in eval mode (a draw at the step's σ with `sample`); a draw, uniform during the first
-        num_expl_steps, otherwise.
-
-        `context` (1, C) is the belief's policy input (BeliefLearner.reset/observe) when the agent has one.
-        """
+        num_expl_steps, otherwise. `context` (1, C): the belief's policy input (BeliefLearner.reset/observe), if any."""
         if not eval_mode and step < self.cfg.num_expl_steps:
             return np.random.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)
         obs_t = torch.as_tensor(obs, device=self.device).unsqueeze(0)
@@ -260,18 +253,16 @@ class DrQV2Agent:
             return self.online(obs).float()
 
     def _step(self, loss: Tensor, opts: list[torch.optim.Optimizer], params: list[Tensor]) -> bool:
-        """Gradients of `params` and step, unless the loss or a gradient is not finite (then skipped and counted).
-
-        Only `params` get gradients: the actor loss passes through the critic heads, whose weight gradients a
-        plain backward() would compute and throw away. backward(inputs=...) rather than autograd.grad, because
-        gradient accumulation gives each gradient its parameter's strides, which the fused Adam kernel assumes.
-        """
+        """Gradients of `params` and step, unless the loss or a gradient is not finite (then skipped and counted)."""
         for opt in opts:
             opt.zero_grad(set_to_none=True)
         if not torch.isfinite(loss):
             self.skipped_updates += 1
             return False
         params = [p for p in params if p.requires_grad]  # e.g. an aux loss's frozen EMA copy
+        # Only `params` get gradients: the actor loss passes through the critic heads, whose weight gradients a plain
+        # backward() would compute and throw away. backward(inputs=...) rather than autograd.grad, because gradient
+        # accumulation gives each gradient its parameter's strides, which the fused Adam kernel assumes.
         loss.backward(inputs=params)
         grads = [p.grad for p in params if p.grad is not None]
         # A sum is non-finite when any element is (barring overflow past 3e38), at the cost of one cheap read.

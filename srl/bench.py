@@ -148,9 +148,7 @@ def _conv_calls(x: torch.Tensor, conv: torch.nn.Conv2d) -> tuple[Callable[[], to
 
 def conv_layers(precision: str, batch_size: int, rounds: int = 7, device: str = "cpu") -> tuple[list[dict], float]:
     """Each encoder conv + ReLU at the update's batch: best seconds over `rounds` and FLOPs of its forward and of
-    its backward (weight and bias gradients, and the input's except for the first conv, whose input is the image).
-    Also the share of an aux=none update that the convolutions take: each round times every layer and then one
-    update, back to back, and the median over rounds is taken (the machine's speed drifts within minutes)."""
+    its backward; and the share of an aux=none update that the convolutions take (median over rounds)."""
     dev = torch.device(device)
     agent, batch = bench_agent("none", precision, batch_size, device)
     x = batch["obs"].contiguous(memory_format=torch.channels_last)
@@ -163,12 +161,15 @@ def conv_layers(precision: str, batch_size: int, rounds: int = 7, device: str = 
         calls.append((forward, backward))
         y = forward()
         flop = 2 * y.numel() * conv.weight[0].numel()  # a multiply-add per output element and input tap
+        # The backward: weight and bias gradients, and the input's except for the first conv (its input is the image).
         rows.append({"layer": i, "in": list(x.shape[1:]), "out": list(y.shape[1:]), "forward_flop": flop,
                      "backward_flop": (2 if i else 1) * flop, "forward_s": float("inf"), "backward_s": float("inf")})
         x = y
     update = functools.partial(agent.update, batch, step=10**6)
     for fn in [update, *(f for pair in calls for f in pair)]:
         fn(), fn()  # warm-up: oneDNN builds its primitives on first use
+    # Each round times every layer and then one update, back to back, and the share is the median over rounds: the
+    # machine's speed drifts within minutes.
     shares = []
     for _ in range(rounds):
         convs = 0.0

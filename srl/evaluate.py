@@ -59,13 +59,7 @@ def run_episodes(env, agent, num_episodes: int, step: int, video_path: Path | No
 def run_meta_episodes(env, agent, tasks: list, rollouts: int, step: int, video_path: Path | None = None,
                       sample: bool = False, repeats: int = 1) -> dict:
     """`repeats` meta-episodes of `rollouts` rollouts per task with the policy mean (draws at the step's σ with
-    `sample`); the belief resets per meta-episode.
-
-    Returns per rollout index k (lists of length N): the mean "return" (and "success" where the suite defines
-    it) over tasks and repeats; "length" the mean rollout length; "never_solved" the tasks no rollout of any
-    repeat succeeded on (a positive return where there is no success flag); "tasks" the count. Video: the
-    first task's first meta-episode.
-    """
+    `sample`), the belief reset per meta-episode; per-rollout summary; video of the first task's first meta-episode."""
     belief = agent.belief
     returns = np.zeros((len(tasks), repeats, rollouts))
     successes = np.zeros((len(tasks), repeats, rollouts), bool)
@@ -99,6 +93,9 @@ def run_meta_episodes(env, agent, tasks: list, rollouts: int, step: int, video_p
             lengths.append(length)
     if frames:
         write_video(video_path, frames)
+    # Per rollout index k (lists of length N): the mean "return" (and "success" where the suite defines it) over tasks
+    # and repeats; "length" the mean rollout length; "never_solved" the tasks no rollout of any repeat succeeded on (a
+    # positive return where there is no success flag); "tasks" the count.
     solved = successes.any((1, 2)) if has_success else (returns > 0).any((1, 2))
     summary = {"tasks": len(tasks), "return": returns.mean((0, 1)).tolist(), "length": float(np.mean(lengths)),
                "never_solved": int((~solved).sum())}

@@ -31,14 +31,13 @@ def orthogonal_init(m: nn.Module) -> None:
 
 
 class _ConvReLU(torch.autograd.Function):
-    """relu(conv2d(x, W, b)) as one oneDNN primitive with ReLU as a post-op (CPU, no padding).
-
-    Unfused, the ReLU is one more full read and write of every activation, forward and backward; fused, only
-    the backward's mask pass remains. Saves what conv and ReLU would save: input, weight and the output.
-    """
+    """relu(conv2d(x, W, b)) as one oneDNN primitive with ReLU as a post-op (CPU, no padding); saves what conv and
+    ReLU would save: input, weight and the output."""
 
     @staticmethod
     def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, stride: int) -> Tensor:
+        # Unfused, the ReLU is one more full read and write of every activation, forward and backward; fused, only the
+        # backward's mask pass remains.
         y = _fused_conv_relu(x, weight, bias, stride)
         ctx.save_for_backward(x, weight, y)
         ctx.stride = stride
@@ -106,12 +105,8 @@ def trunk(repr_dim: int, feature_dim: int) -> nn.Sequential:
 
 
 class MLP(nn.Sequential):
-    """Two hidden ReLU layers; the output layer runs in fp32, also under bf16 autocast.
-
-    Q, V and the policy mean are its outputs. In bf16 (8 significant bits) Q values near 5 lie on a grid of 0.03,
-    a third of a −0.1 step reward, and TD learning reads differences of that size. The hidden layers, nearly all
-    of a head's FLOPs, stay under autocast: whole heads in fp32 made a bf16 update 1.12× slower, this 1.02×.
-    """
+    """Two hidden ReLU layers; the output layer runs in fp32, also under bf16 autocast (Q, V and the policy mean are
+    its outputs)."""
 
     def __init__(self, in_dim: int, hidden_dim: int, out_dim: int):
         super().__init__(nn.Linear(in_dim, hidden_dim), nn.ReLU(inplace=True),
@@ -122,6 +117,9 @@ class MLP(nn.Sequential):
         *hidden, output = self
         for layer in hidden:
             x = layer(x)
+        # In bf16 (8 significant bits) Q values near 5 lie on a grid of 0.03, a third of a −0.1 step reward, and TD
+        # learning reads differences of that size. The hidden layers, nearly all of a head's FLOPs, stay under
+        # autocast: whole heads in fp32 made a bf16 update 1.12× slower, this 1.02×.
         with torch.autocast(x.device.type, enabled=False):
             return output(x.float())
 

@@ -102,12 +102,8 @@ class ReplayBuffer:
 
     def add(self, action: np.ndarray, reward: float, discount: float, frame: np.ndarray,
             state: np.ndarray | None = None, **meta: int) -> None:
-        """Append one transition: the action taken, its reward, discount (0 on termination), the new frame [and
-        the env's state after it, with state_dim].
-
-        A meta replay also needs task_id, meta_id, rollout and meta_step (the transitions before this one in its
-        meta-episode).
-        """
+        """Append one transition: action, reward, discount (0 on termination), the new frame [and the env's state after
+        it, with state_dim]; a meta replay also takes task_id, meta_id, rollout, meta_step (transitions before it)."""
         if self._pending is None:
             raise RuntimeError("add() before add_first()")
         if self.meta and set(meta) != set(META_FIELDS) or not self.meta and meta:
@@ -232,14 +228,8 @@ class ReplayBuffer:
 
     # ---------------------------------------------------------------- sampling
     def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        """A batch of transitions drawn uniformly over all stored ones (keys and shapes: docs/INTERFACES.md).
-
-        For transition t of an episode of L steps, m = min(nstep, L - t) steps are used: reward = Σ_{i<m} γ^i
-        Π_{j<i} d_{t+j} r_{t+i}, discount = γ^m Π_{j<m} d_{t+j}, next_obs = stack at t + m. So the last nstep-1
-        transitions train with a shorter horizon (DrQ-v2 never samples them) and a termination (d = 0) inside the
-        horizon stops both the reward sum and the bootstrap. Frame stacks repeat an episode's first frame; sequence
-        entries past the episode end repeat its last transition (seq_mask 0) and its last frame.
-        """
+        """A batch of transitions drawn uniformly over all stored ones, with n-step targets (keys and shapes:
+        docs/INTERFACES.md)."""
         with self._lock:
             if self._num_transitions == 0:
                 raise ValueError("sample() before any episode was completed")
@@ -250,9 +240,8 @@ class ReplayBuffer:
 
     def _transitions(self, episode: np.ndarray, t: np.ndarray, nstep: bool = True
                      ) -> tuple[dict[str, np.ndarray], np.ndarray | None, np.ndarray | None]:
-        """The batch of transitions t of episodes (positions in the ring's episode list), both (B,), with
-        (steps m used by the n-step target (B,), weight (B, n) of r_{t+i} in the n-step reward); without
-        `nstep` the batch lacks reward, discount and next_obs (the caller's n-step target sets them)."""
+        """Transitions t of episodes (ring episode-list positions), both (B,), with the n-step target's steps m (B,) and
+        weight (B, n) of r_{t+i}; without `nstep`: no reward, discount, next_obs (the caller's target sets them)."""
         start, length = self._starts[episode], self._lengths[episode]  # (B,)
         batch = {"obs": self._stack(start, t)}
         for name, array in self._fields.items():
@@ -260,11 +249,16 @@ class ReplayBuffer:
                 batch[name] = array[(start + t) % self.num_slots]
 
         steps = weight = None
+        # Transition t of an episode of L steps uses m = min(nstep, L - t) steps: reward = Σ_{i<m} γ^i Π_{j<i} d_{t+j}
+        # r_{t+i}, discount = γ^m Π_{j<m} d_{t+j}, next_obs = the stack at t + m. So the last nstep-1 transitions train
+        # with a shorter horizon (DrQ-v2 never samples them), and a termination (d = 0) inside the horizon stops both
+        # the reward sum and the bootstrap.
         if nstep:
             inside, slot = self._window(start, length, t, self.nstep)  # (B, n)
             steps, weight = self._nstep_target(batch, slot, inside, self._fields["discount"][slot])
             batch["next_obs"] = self._stack(start, t + steps)
 
+        # Sequence entries past the episode end repeat its last transition (seq_mask 0) and its last frame.
         if self.seq_len:
             inside, slot = self._window(start, length, t, self.seq_len)  # (B, T)
             batch["seq_action"] = self._fields["action"][slot]
@@ -289,24 +283,8 @@ class ReplayBuffer:
 
     def sample_meta(self, num_meta: int, batch_size: int, rng: np.random.Generator, window: int = 0,
                     burn_in: int = 0, bamdp: bool = True) -> dict[str, np.ndarray]:
-        """M meta-episodes (their whole prefixes, for beliefs and the ELBO) and B transitions drawn from them.
-
-        Meta-episodes are drawn uniformly (distinct while there are enough); each transition picks one of the M,
-        then a transition in it. A meta-episode longer than `window` transitions (window > 0) is cut to a random
-        window whose belief starts from the prior; transitions are then drawn after its first burn_in steps
-        (unless it starts at step 0) and at least nstep before its end (unless it ends the meta-episode).
-        bamdp: the n-step target runs on across rollouts (VariBAD's BA-MDP): a rollout's end, terminated or not,
-        is a reset inside the meta-episode, so its last step continues into the next rollout's first observation
-        (with the belief carried over); only the meta-episode (or a window's last transition) ends it. Otherwise
-        each rollout is its own episode, as sample() treats it (PEARL). Sequences (seq_*) never cross a rollout.
-        Keys besides sample()'s (W = longest window, F = its frames, L + number of rollouts in it):
-          meta_obs (M, F, k*C, H, W) uint8 stacked obs of every frame (with state_dim: meta_state (M, F, S) the
-          env's state instead); meta_z (M, W) frame of z_t (z_{t+1} is the next frame); meta_action (M, W, A);
-          meta_reward (M, W); meta_mask (M, W); meta_task (M,);
-          meta_row (B,) which meta-episode; prefix (B,) transitions before it in its window (belief index) and
-          next_prefix (B,) the same for next_obs; nstep_index, nstep_weight (B, n): reward = Σ_i weight_i ·
-          meta_reward[meta_row, nstep_index_i] (the n-step sum, for relabelled rewards).
-        """
+        """M meta-episodes (their whole prefixes, for beliefs and the ELBO) and B transitions drawn from them; how they
+        are drawn (window, burn_in, bamdp) and the keys: docs/INTERFACES.md."""
         if not self.meta:
             raise ValueError("sample_meta() needs a replay built with meta=True")
         if window and window < burn_in + self.nstep:
@@ -326,6 +304,8 @@ class ReplayBuffer:
                 is_transition = frame_pos < np.repeat(lengths, lengths + 1)  # not an episode's last frame
                 trans_frame = np.flatnonzero(is_transition)  # (L,) frame of z_t of each transition
                 total = len(trans_frame)
+                # A longer meta-episode is cut to a random window (its belief starts from the prior); transitions are
+                # drawn after burn_in (unless it starts at step 0) and nstep before its end (unless it ends there).
                 j0 = int(rng.integers(0, total - window + 1)) if 0 < window < total else 0
                 j1 = min(total, j0 + window) if window else total
                 lo = j0 + (burn_in if j0 > 0 else 0)
@@ -358,6 +338,7 @@ class ReplayBuffer:
             lo = np.array([r[5] for r in rows])[row]
             hi = np.array([r[6] for r in rows])[row]
             prefix = lo + (rng.random(batch_size) * (hi - lo)).astype(np.int64)
+            # Sequences (seq_*) never cross a rollout; with bamdp the n-step target does (VariBAD's BA-MDP).
             batch, steps, weight = self._transitions(trans_episode[row, prefix], trans_pos[row, prefix], not bamdp)
             if bamdp:
                 steps, weight = self._bamdp_nstep(batch, row, prefix, sizes, trans_episode, trans_pos, trans_slot,
@@ -398,6 +379,7 @@ class ReplayBuffer:
 
     def _stack(self, start: np.ndarray, pos: np.ndarray) -> np.ndarray:
         """Frame stacks ending at episode positions pos (B, ...) -> uint8 (B, ..., k*C, H, W), newest last."""
+        # Stacks reaching before the episode's start repeat its first frame.
         frame_pos = np.maximum(pos[..., None] + np.arange(1 - self.frame_stack, 1), 0)  # (B, ..., k)
         start = start.reshape(start.shape + (1,) * (frame_pos.ndim - start.ndim))
         frames = self._frames[(start + frame_pos) % self.num_slots]  # (B, ..., k, C, H, W)

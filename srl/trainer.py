@@ -442,10 +442,8 @@ class Trainer:
         return self.agent.imaginary_task({k: torch.as_tensor(v, device=self.agent.device) for k, v in sources.items()})
 
     def _store_transition(self, action: np.ndarray, reward: float, discount: float, obs: np.ndarray) -> float:
-        """Into the replay (with the meta-episode fields) and, for a belief agent, into the running belief.
-
-        Returns the reward stored: in an imaginary meta-episode, the imaginary task's instead of the env's.
-        """
+        """Into the replay (with the meta-episode fields) and, for a belief agent, into the running belief; returns the
+        reward stored: in an imaginary meta-episode, the imaginary task's instead of the env's."""
         if self.family is None:
             self.replay.add(action, reward, discount, obs[-3:])
             return reward

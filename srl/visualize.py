@@ -85,16 +85,14 @@ def _eligible_distances(latents: Tensor, min_gap: int, times: Tensor | None,
 
 def closest_pairs(latents: Tensor, min_gap: int, k: int, times: Tensor | None = None,
                   block: int = 1024) -> list[Pair]:
-    """The k pairs (i, j) with times[j] − times[i] ≥ min_gap and the smallest L2 latent distance, closest first.
-
-    times (default: the row index) places each state on one time line, e.g. its position in the rollouts.
-    Distances are computed a block of rows at a time, so memory is O(block · N) rather than O(N²).
-    """
+    """The k pairs (i, j) with times[j] − times[i] ≥ min_gap and the smallest L2 latent distance, closest first;
+    times (default: the row index) places each state on one time line, e.g. its position in the rollouts."""
     if min_gap < 1:
         raise ValueError(f"min_gap must be at least 1 (a state is never paired with itself), got {min_gap}")
     latents = latents.float()
     n = len(latents)
     best_d, best_idx = torch.empty(0), torch.empty(0, dtype=torch.long)
+    # A block of rows of distances at a time, so memory is O(block · N) rather than O(N²).
     for start, dist in _eligible_distances(latents, min_gap, times, block):
         d, idx = torch.topk(dist.flatten(), min(k, dist.numel()), largest=False)
         best_d = torch.cat([best_d, d])
@@ -115,25 +113,22 @@ def mean_pair_distance(latents: Tensor, min_gap: int, times: Tensor | None = Non
 
 
 def first_occurrences(obs: np.ndarray) -> np.ndarray:
-    """Indices of the first state with each distinct observation, in visiting order.
-
-    Pixel-identical observations have identical latents, so pairing them would only fill the figure with
-    distance-0 pairs (common where episodes repeat, e.g. gridworld under a deterministic policy).
-    """
+    """Indices of the first state with each distinct observation, in visiting order."""
+    # Pixel-identical observations have identical latents, so pairing them would only fill the figure with
+    # distance-0 pairs (common where episodes repeat, e.g. gridworld under a deterministic policy).
     _, first = np.unique(obs.reshape(len(obs), -1), axis=0, return_index=True)
     return np.sort(first)
 
 
 def value_gradient(agent, obs: np.ndarray) -> Tensor:
-    """∂ min(Q1, Q2)(s, π(s)) / ∂s for uint8 states (B, 3k, H, W), per raw 0–255 pixel value, all channels.
-
-    The action π(s) (policy mean) is held fixed: this is the critic's and encoder's sensitivity, and a trained
-    actor sits where ∂Q/∂a ≈ 0, so the path through the actor would add little.
-    """
+    """∂ min(Q1, Q2)(s, π(s)) / ∂s for uint8 states (B, 3k, H, W), per raw 0–255 pixel value, all channels, with
+    the action π(s) (policy mean) held fixed."""
     x = torch.as_tensor(obs, device=agent.device).float().requires_grad_(True)
     # A float input takes the encoder's own path: its .to(float32) keeps the graph, and x/255 − 0.5 stays
     # folded into the first conv, so this is exactly the function the agent computes on uint8 pixels.
     h = agent.encoder(x)
+    # Held fixed: this is the critic's and encoder's sensitivity, and a trained actor sits where ∂Q/∂a ≈ 0, so the
+    # path through the actor would add little.
     with torch.no_grad():
         action = agent.actor(h, 1.0).mean
     q1, q2 = agent.critic(h, action)

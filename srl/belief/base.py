@@ -69,10 +69,8 @@ def at_prefix(values: Tensor, prefix: Tensor) -> Tensor:
 
 
 def hold_last(values: Tensor, mask: Tensor) -> Tensor:
-    """values (B, L+1, ·) per prefix -> the same with each padded prefix replaced by the last real one.
-
-    Exact for right padding (mask 1…1 0…0), the layout the recurrent heads assume.
-    """
+    """values (B, L+1, ·) per prefix -> the same with each padded prefix replaced by the last real one; exact for
+    right padding (mask 1…1 0…0), the layout the recurrent heads assume."""
     steps = torch.arange(1, mask.shape[1] + 1, device=mask.device) * (mask > 0)  # (B, L)
     last = torch.cat([steps.new_zeros(mask.shape[0], 1), steps], 1).cummax(1).values  # (B, L+1)
     return values.gather(1, last.unsqueeze(-1).expand(-1, -1, values.shape[-1]))
@@ -124,14 +122,12 @@ class BeliefHead(nn.Module):
         raise NotImplementedError
 
     def loss(self, seq: Transitions, mask: Tensor, states: Any = None) -> tuple[Tensor, dict[str, Tensor]]:
-        """Scalar −ELBO: Σ_j (r̂(b_t, z_j, a_j, z_{j+1}) − r_j)² over the whole meta-episode + regulariser.
-
-        Averaged over n_prefixes uniform prefixes t ∈ 0..len per row; without a decoder only the regulariser.
-        `states` is states(seq, mask) when the caller has it already (the policy's beliefs come from it too).
-        """
+        """Scalar −ELBO: Σ_j (r̂(b_t, z_j, a_j, z_{j+1}) − r_j)² over the whole meta-episode + regulariser, averaged over
+        n_prefixes uniform prefixes t ∈ 0..len per row (only the regulariser without a decoder)."""
         lengths = mask.sum(1, keepdim=True)  # (B, 1)
         prefix = (torch.rand(mask.shape[0], self.cfg.n_prefixes, device=mask.device) * (lengths + 1)).long()
         prefix = prefix.clamp(max=mask.shape[1])  # (B, P); rand < 1 keeps it ≤ len, the clamp guards rounding
+        # `states` is states(seq, mask) when the caller has it already (the policy's beliefs come from it too).
         samples, reg, metrics = self.elbo_terms(self.states(seq, mask) if states is None else states, prefix)
         loss = reg.mean()
         if self.decoder is not None:

@@ -6,35 +6,30 @@ from torch import Tensor, nn
 
 
 class RewardDecoder(nn.Module):
-    """MLP on [b, drop(z_t, a_t, z_{t+1})]; dropping the transition makes the reward depend on b (LDM's fix).
-
-    The transition x conditions the belief's features FiLM-style: h = belief_in(b) ⊙ (1 + γ) + β with
-    (β, γ) = transition_in(drop(x)), bias-free, so a fully dropped transition leaves h = belief_in(b) and a reward
-    of the belief alone. The product lets each transition read its own linear view of the belief features (a goal
-    reward matches s' against the believed goal), which an additive first layer must carve out of its ReLUs; on
-    the gridworld Bayes check it cut the decoder-implied posterior's TV by about a quarter at equal steps. γ's
-    weights start at a tenth of the default init, so training starts close to the additive MLP.
-
-    The first layer is split into a belief part and a transition part, so inputs of different leading shapes
-    broadcast against each other (one belief per row against all its transitions, as imaginary_rewards does).
-    """
+    """MLP on [b, drop(z_t, a_t, z_{t+1})]; dropping the transition makes the reward depend on b (LDM's fix). The
+    transition x conditions b's features FiLM-style: h = belief_in(b) ⊙ (1 + γ) + β, (β, γ) = transition_in(drop(x))."""
 
     def __init__(self, belief_dim: int, latent_dim: int, action_dim: int, hidden_dim: int, p_drop: float) -> None:
         super().__init__()
         self.p_drop = p_drop
+        # The first layer is split into a belief part and a transition part, so inputs of different leading shapes
+        # broadcast against each other (one belief per row against all its transitions, as imaginary_rewards does).
         self.belief_in = nn.Linear(belief_dim, hidden_dim)
+        # Bias-free, so a fully dropped transition leaves h = belief_in(b) and a reward of the belief alone. The product
+        # lets each transition read its own linear view of the belief features (a goal reward matches s' against the
+        # believed goal), which an additive first layer must carve out of its ReLUs; on the gridworld Bayes check it
+        # cut the decoder-implied posterior's TV by about a quarter at equal steps.
         self.transition_in = nn.Linear(2 * latent_dim + action_dim, 2 * hidden_dim, bias=False)  # (β, γ)
+        # γ's weights start at a tenth of the default init, so training starts close to the additive MLP.
         with torch.no_grad():
             self.transition_in.weight[hidden_dim:] *= 0.1
         self.net = nn.Sequential(nn.ReLU(), nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, 1))
 
     def forward(self, belief: Tensor, z: Tensor, action: Tensor, z_next: Tensor, dropout: bool = True) -> Tensor:
-        """(..., d), (..., D), (..., A), (..., D), broadcastable -> (..., 1) predicted r_t.
-
-        Dropout follows `dropout`, not train(): it stays on while generating imaginary rewards; turn it off only
-        to read the decoder's prediction under a chosen mask (diagnostics, tests): pass the kept inputs scaled
-        by 1/(1 − p_drop) and the dropped ones as zeros.
-        """
+        """(..., d), (..., D), (..., A), (..., D), broadcastable -> (..., 1) predicted r_t. Dropout follows `dropout`,
+        not train(); with dropout=False, pass the kept inputs scaled by 1/(1 − p_drop) and the dropped ones as zeros."""
+        # `dropout`, not train(): dropout stays on while generating imaginary rewards; it is off only to read the
+        # decoder's prediction under a chosen mask (diagnostics, tests).
         transition = torch.cat([z, action, z_next], -1)
         if dropout and self.p_drop > 0:
             # Inverted dropout as F.dropout (keep w.p. 1 − p, scale by 1/(1 − p)), but a uniform draw compared in

@@ -1,4 +1,10 @@
-"""The action-repeat loop every suite shares: N simulator steps, summed reward, one render at the end."""
+"""The action-repeat loop every suite shares: N simulator steps, summed reward, one render at the end.
+
+A suite's PixelEnv subclass implements _reset_sim(seed), _sim_step(action) -> (reward, terminated, success, discount),
+_render() -> (H, W, 3) uint8 and _free(). Envs of meta-RL task families (srl/tasks.py) also override set_task(params);
+callers hold the FrameStack make_env returns and use `env.unwrapped.set_task(task.params)` (FrameStack.set_task passes
+through too), then reset().
+"""
 from __future__ import annotations
 
 import atexit
@@ -19,12 +25,8 @@ STATE_SUITES = ("gridworld", "dmc")
 
 
 class PixelEnv(gym.Env):
-    """Pixel observations (3, H, W) uint8, actions float32 in [-1, 1], a time limit in simulator steps.
-
-    Subclasses implement _reset_sim(seed), _sim_step(action) -> (reward, terminated, success, discount),
-    _render() -> (H, W, 3) uint8 and _free(). Envs of meta-RL task families (srl/tasks.py) also override
-    set_task(params).
-    """
+    """Pixel observations (3, H, W) uint8, actions float32 in [-1, 1], a time limit in simulator steps; subclasses
+    implement the simulator hooks the module docstring lists."""
 
     metadata = {"render_modes": ["rgb_array"]}
     defines_success = True  # info carries "success" only for suites that define it (not DMC)
@@ -69,21 +71,15 @@ class PixelEnv(gym.Env):
         return self._frame(), total, terminated, truncated, info
 
     def set_task(self, params: dict) -> None:
-        """Become the task with these parameters (a srl.tasks.Task's `params`) from the NEXT reset() on.
-
-        The episode in progress is not changed: call reset() after set_task. Callers hold the FrameStack that
-        make_env returns and use `env.unwrapped.set_task(task.params)` (FrameStack.set_task passes through too).
-        Only the envs of meta-RL families override this; every other task raises ValueError.
-        """
+        """Become the task with these parameters (a srl.tasks.Task's `params`) from the NEXT reset() on, not in the
+        episode in progress. Only the envs of meta-RL families override this; every other task raises ValueError."""
         name = getattr(self, "task_name", None) or type(self).__name__
         raise ValueError(f"task {name} has no task parameters; meta-RL families are gridworld/<N>, dmc/cheetah_vel, "
                          "dmc/reacher_goal, metaworld/ml1-<task>, metaworld/ml10")
 
     def state(self) -> np.ndarray:
-        """The simulator's low-dimensional state, float32 (S,): what a belief with belief.input=state reads.
-
-        Only the suites in STATE_SUITES override this; every other task raises ValueError.
-        """
+        """The simulator's low-dimensional state, float32 (S,): what a belief with belief.input=state reads. Only the
+        suites in STATE_SUITES override this; every other task raises ValueError."""
         name = getattr(self, "task_name", None) or type(self).__name__
         raise ValueError(f"task {name} has no low-dimensional state for belief.input=state; suites with one: "
                          f"{', '.join(STATE_SUITES)}. Use belief.input=latent (the default).")

@@ -71,18 +71,14 @@ class DMCEnv(PixelEnv):
 
 
 def _first_train_task(family: str) -> dict:
-    """The default task of a meta-RL env before any set_task: train task 0 of make_family(family, seed=0)."""
+    """The default task of a meta-RL env before any set_task: train task 0 of make_family(family, seed=0) (a train-split
+    task, so an env that is never given a task does not train on a test task)."""
     return dict(make_family(family, seed=0).tasks("train")[0].params)
 
 
 class CheetahVelEnv(DMCEnv):
     """`dmc/cheetah_vel`: dm_control's cheetah (the `run` task's physics and initial state) with reward
-    srl.tasks.CheetahVelocity.reward(v, v*) = −|v − v*| per simulator step, v = physics.speed() (the torso's
-    forward speed, the subtree linear velocity sensor) after the step, v* from set_task({"velocity": v*}).
-
-    Default v* before any set_task: the first train task of make_family("dmc/cheetah_vel", seed=0) (decision: a
-    train-split task, so an env that is never given a task does not train on a test task).
-    """
+    srl.tasks.CheetahVelocity.reward(v, v*) = −|v − v*| per simulator step, v* from set_task({"velocity": v*})."""
 
     def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
         super().__init__(task, render, seed, load=("cheetah", "run"))
@@ -100,24 +96,22 @@ class CheetahVelEnv(DMCEnv):
 
     def _sim_step(self, action: np.ndarray) -> tuple[float, bool, bool, float]:
         _, terminated, success, discount = super()._sim_step(action)  # dm_control's run reward is dropped
+        # v = physics.speed() after the step: the torso's forward speed (the subtree linear velocity sensor).
         return float(CheetahVelocity.reward(self._env.physics.speed(), self.velocity)), terminated, success, discount
 
 
 class ReacherGoalEnv(DMCEnv):
-    """`dmc/reacher_goal`: dm_control's reacher_easy (target sphere size 0.05, so the sparse reward
-    tolerance(finger-to-target distance, (0, 0.05 + 0.01)) of dm_control's reacher is unchanged) whose target
-    is put at the task's (x, y) at every reset instead of dm_control's random position (the arm's initial
-    joint angles stay random).
-
-    The target is hidden from the pixels (decision: a true meta-RL task, the goal must be inferred from
-    rewards): its rgba alpha is 0, and MuJoCo does not draw geoms with alpha 0 (nor their shadows or reflections).
-    Default target before any set_task: the first train task of make_family("dmc/reacher_goal", seed=0).
-    """
+    """`dmc/reacher_goal`: dm_control's reacher_easy with its target, hidden from the pixels, put at the task's (x, y)
+    at every reset instead of dm_control's random position (the arm's initial joint angles stay random)."""
 
     def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
+        # reacher_easy: target sphere size 0.05, so the sparse reward tolerance(finger-to-target distance,
+        # (0, 0.05 + 0.01)) of dm_control's reacher is unchanged.
         super().__init__(task, render, seed, load=("reacher", "easy"))
         params = _first_train_task("dmc/reacher_goal")
         self.target = self._next_target = self._target_of(params)
+        # Hidden so that the goal must be inferred from rewards (a true meta-RL task): MuJoCo does not draw geoms with
+        # alpha 0, nor their shadows or reflections.
         self._env.physics.named.model.geom_rgba["target", 3] = 0.0
         dm_init = self._env.task.initialize_episode
 

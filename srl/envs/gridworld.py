@@ -69,17 +69,14 @@ class GridWorld(PixelEnv):
         self._fixed_goal = cell
 
     def set_task(self, params: dict) -> None:
-        """A srl.tasks.GridGoals task: {"goal": (row, col)}, fixed from the next reset() on (every later episode).
-
-        Optional key "terminate_on_goal" (bool) changes whether reaching the goal ends the episode; without it the
-        current setting stays (True by default: gridworld/<N> episodes end at the goal). Meta-RL rollouts that
-        should keep collecting reward 1 per step at the goal (VariBAD's gridworld) pass False.
-        """
+        """A srl.tasks.GridGoals task: {"goal": (row, col)}, fixed from the next reset() on (every later episode); the
+        optional "terminate_on_goal" (bool) says if the goal ends episodes (unchanged without it; True by default)."""
         unknown = set(params) - {"goal", "terminate_on_goal"}
         if "goal" not in params or unknown:
             raise ValueError(f"gridworld task parameters are {{'goal': (row, col)[, 'terminate_on_goal': bool]}}, "
                              f"got keys {sorted(params)}")
         self._fixed_goal = self._cell(params["goal"])  # self.goal (this episode's) changes at reset
+        # Meta-RL rollouts that should keep collecting reward 1 per step at the goal (VariBAD's gridworld) pass False.
         if "terminate_on_goal" in params:
             self._next_terminate = bool(params["terminate_on_goal"])
 

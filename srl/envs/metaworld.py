@@ -92,14 +92,10 @@ def default_params(name: str) -> dict[str, Any]:
 
 class MetaWorldTaskEnv(MetaWorldEnv):
     """`metaworld/ml1-<task>` / `metaworld/ml10`: one raw Meta-World v3 env set to a benchmark task (goal hidden
-    from the state, as in ML1/ML10; the pixels show what the scene shows). Rendering as MetaWorldEnv: the
-    task's camera (corner2), rotated upright, image_size square.
-
-    set_task(params) takes effect at the next reset(): the benchmark is built (cached per process), and where the
-    task's env class differs from the current one (ML10) the env is rebuilt and the old one's renderer freed.
-    """
+    from the state, as in ML1/ML10; the pixels show what the scene shows); set_task takes effect at the next reset()."""
 
     def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
+        # Rendered as MetaWorldEnv: the task's camera (corner2), rotated upright, image_size square.
         self._camera = task.camera or "corner2"
         self._image_size, self._fast = task.image_size, render.fast
         self._episode_frames = task.episode_frames
@@ -129,6 +125,8 @@ class MetaWorldTaskEnv(MetaWorldEnv):
         self._pending = dict(params)
 
     def _reset_sim(self, seed: int | None) -> None:
+        # The benchmark is built once per process (cached); where the task's env class differs from the current one
+        # (ML10) the env is rebuilt and the old one's renderer freed.
         if self._pending is not None:
             task = resolve(self._pending)
             cls = metaworld.ALL_V3_ENVIRONMENTS[task.env_name]

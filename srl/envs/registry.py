@@ -60,14 +60,11 @@ def meta_tasks(suite: str) -> dict[str, dict]:
 
 
 def task_names(suite: str | None = None, meta: bool = False) -> list[str]:
-    """Every listed name `suite/task` (of one suite, or all); gym/<id> also accepts unlisted Gymnasium ids.
-
-    meta=True adds the meta-RL task envs (dmc/cheetah_vel, dmc/reacher_goal, metaworld/ml1-<task>, metaworld/ml10;
-    gridworld/<N> is listed already), which are valid names too but not suite tasks of their own.
-    """
+    """Every listed name `suite/task` (of one suite, or all); gym/<id> also accepts unlisted Gymnasium ids. meta=True
+    adds the meta-RL task envs, valid names too but not suite tasks of their own (gridworld/<N> is listed already)."""
     suites = _suites(suite)
     names = [f"{s}/{t}" for s in suites for t in suite_config(s)["tasks"]]
-    return names + meta_task_names(suite) if meta else names
+    return names + meta_task_names(suite) if meta else names  # e.g. dmc/cheetah_vel, metaworld/ml1-<task>, ml10
 
 
 def meta_task_names(suite: str | None = None) -> list[str]:
