@@ -5,7 +5,7 @@ import contextlib
 import ctypes
 import math
 import platform
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 import torch
@@ -50,7 +50,7 @@ def keep_freed_memory() -> bool:
     return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 2**31 - 1))
 
 
-def make_adam(params, lr: float) -> torch.optim.Adam:
+def make_adam(params: Iterable[Tensor], lr: float) -> torch.optim.Adam:
     """Adam with the fused kernel (one pass over parameters, grads and moments; CPU and CUDA)."""
     return torch.optim.Adam(params, lr=lr, fused=True)
 
@@ -64,9 +64,9 @@ def resolve_device(name: str) -> torch.device:
 class DrQV2Agent:
     """Encoder + actor + twin critic; the aux loss trains the encoder and critic trunk with the critic loss."""
 
-    def __init__(self, obs_shape: tuple[int, ...], action_dim: int, cfg: AgentConfig, aux_cfg, task: TaskConfig,
+    def __init__(self, obs_shape: tuple[int, ...], action_dim: int, cfg: AgentConfig, aux_cfg: Any, task: TaskConfig,
                  dynamics_cfg: DynamicsConfig, device: torch.device, precision: str = "fp32",
-                 belief_cfg: Any = None, imagine_cfg: Any = None, state_dim: int = 0):
+                 belief_cfg: Any = None, imagine_cfg: Any = None, state_dim: int = 0) -> None:
         """state_dim > 0: the belief reads the env's state of that size (belief.input=state), not z."""
         self.cfg, self.task, self.device, self.action_dim = cfg, task, device, action_dim
         self.state_dim = state_dim

@@ -22,7 +22,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode, conv_flop_count
@@ -232,7 +232,7 @@ print(json.dumps(getattr(bench, sys.argv[1])(**json.loads(sys.argv[2]))))
 """
 
 
-def isolated(function: str, **kwargs) -> dict:
+def isolated(function: str, **kwargs: Any) -> dict:
     """srl.bench.<function>(**kwargs) in a fresh interpreter (as training runs: glibc keeping freed memory)."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     out = subprocess.run([sys.executable, "-c", _CHILD, function, json.dumps(kwargs)], check=True,

@@ -5,9 +5,16 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, NoReturn
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
+
+if TYPE_CHECKING:  # annotations only: at run time the functions that need them import these modules
+    import gymnasium as gym
+
+    from srl.agent import DrQV2Agent
+    from srl.config import EvalConfig, TrainConfig
 
 
 class UserError(Exception):
@@ -66,7 +73,7 @@ def _task_choices(args: list[str]) -> list[str]:
     return names
 
 
-def fail(message: str, code: int = 2) -> None:
+def fail(message: str, code: int = 2) -> NoReturn:
     print(f"error: {message}", file=sys.stderr)
     raise SystemExit(code)
 
@@ -249,7 +256,8 @@ def evaluate(cfg: DictConfig) -> dict:
     return summary
 
 
-def evaluate_meta(env, agent, train_cfg, cfg, step: int, video: Path | None) -> dict:
+def evaluate_meta(env: gym.Env, agent: DrQV2Agent, train_cfg: TrainConfig, cfg: EvalConfig, step: int,
+                  video: Path | None) -> dict:
     """Meta-RL checkpoint: per split, the return/success of each rollout index and the tasks never solved."""
     from srl.evaluate import run_meta_episodes
     from srl.tasks import make_family

@@ -77,7 +77,7 @@ def expectile_loss(pred: Tensor, target: Tensor, expectile: float) -> Tensor:
 class ValueNetwork(nn.Module):
     """V(s) on sg(encoder features): its own trunk (the critic's shape) and a 1024-1024 MLP head."""
 
-    def __init__(self, repr_dim: int, feature_dim: int, hidden_dim: int, context_dim: int = 0):
+    def __init__(self, repr_dim: int, feature_dim: int, hidden_dim: int, context_dim: int = 0) -> None:
         super().__init__()
         self.trunk = trunk(repr_dim, feature_dim)
         self.head = MLP(feature_dim + context_dim, hidden_dim, 1)
@@ -92,9 +92,9 @@ class DrMAgent(DrQV2Agent):
 
     cfg: DrMConfig
 
-    def __init__(self, obs_shape: tuple[int, ...], action_dim: int, cfg: DrMConfig, aux_cfg, task: TaskConfig,
+    def __init__(self, obs_shape: tuple[int, ...], action_dim: int, cfg: DrMConfig, aux_cfg: Any, task: TaskConfig,
                  dynamics_cfg: DynamicsConfig, device: torch.device, precision: str = "fp32",
-                 belief_cfg: Any = None, imagine_cfg: Any = None, state_dim: int = 0):
+                 belief_cfg: Any = None, imagine_cfg: Any = None, state_dim: int = 0) -> None:
         super().__init__(obs_shape, action_dim, cfg, aux_cfg, task, dynamics_cfg, device, precision, belief_cfg,
                          imagine_cfg, state_dim)
         self.value = ValueNetwork(self.encoder.repr_dim, cfg.feature_dim, cfg.hidden_dim,

@@ -3,9 +3,16 @@ from __future__ import annotations
 
 import itertools
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:  # annotations only: episodes need none of these modules at run time
+    import gymnasium as gym
+
+    from srl.agent import DrQV2Agent
+    from srl.tasks import Task
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int = 20, scale: int = 3) -> None:
@@ -18,12 +25,12 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 20, scale: int 
             writer.append_data(np.ascontiguousarray(frame.transpose(1, 2, 0).repeat(scale, 0).repeat(scale, 1)))
 
 
-def env_state(agent, env) -> np.ndarray | None:
+def env_state(agent: DrQV2Agent, env: gym.Env) -> np.ndarray | None:
     """The env's state when the agent's belief reads it (belief.input=state), else None."""
     return env.unwrapped.state() if agent.state_dim else None
 
 
-def run_episodes(env, agent, num_episodes: int, step: int, video_path: Path | None = None,
+def run_episodes(env: gym.Env, agent: DrQV2Agent, num_episodes: int, step: int, video_path: Path | None = None,
                  sample: bool = False) -> dict:
     """Run `num_episodes` with the policy mean (draws at the step's σ with `sample`); returns mean/std/min/max
     return, mean length, success rate."""
@@ -56,8 +63,8 @@ def run_episodes(env, agent, num_episodes: int, step: int, video_path: Path | No
     return summary
 
 
-def run_meta_episodes(env, agent, tasks: list, rollouts: int, step: int, video_path: Path | None = None,
-                      sample: bool = False, repeats: int = 1) -> dict:
+def run_meta_episodes(env: gym.Env, agent: DrQV2Agent, tasks: list[Task], rollouts: int, step: int,
+                      video_path: Path | None = None, sample: bool = False, repeats: int = 1) -> dict:
     """`repeats` meta-episodes of `rollouts` rollouts per task with the policy mean (draws at the step's σ with
     `sample`), the belief reset per meta-episode; per-rollout summary; video of the first task's first meta-episode."""
     belief = agent.belief

@@ -12,7 +12,7 @@ from srl.config import WandbConfig
 class CSVLog:
     """Append-only CSV whose header is fixed by its first row; rows are flushed as they are written."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path) -> None:
         self.path = path
         self.fields: list[str] | None = None
         if path.exists() and path.stat().st_size > 0:
@@ -53,7 +53,7 @@ class Logger:
     """train.csv (one row per episode), eval.csv (one per evaluation), update.csv (averaged update metrics),
     faults.csv (environment faults)."""
 
-    def __init__(self, run_dir: Path, config: dict, wandb_cfg: WandbConfig, resume_frame: int | None = None):
+    def __init__(self, run_dir: Path, config: dict, wandb_cfg: WandbConfig, resume_frame: int | None = None) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
         self.csv = {kind: CSVLog(run_dir / f"{kind}.csv") for kind in ("train", "eval", "update", "faults")}

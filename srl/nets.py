@@ -73,7 +73,7 @@ def conv_relu(x: Tensor, weight: Tensor, bias: Tensor, stride: int) -> Tensor:
 class Encoder(nn.Module):
     """uint8 (B, C, 84, 84) → features (B, 32·35·35); x/255 − 0.5 is folded into the first convolution."""
 
-    def __init__(self, in_channels: int, image_size: int = 84):
+    def __init__(self, in_channels: int, image_size: int = 84) -> None:
         super().__init__()
         self.convs = nn.ModuleList([nn.Conv2d(in_channels, 32, 3, stride=2)] +
                                    [nn.Conv2d(32, 32, 3, stride=1) for _ in range(3)])
@@ -108,7 +108,7 @@ class MLP(nn.Sequential):
     """Two hidden ReLU layers; the output layer runs in fp32, also under bf16 autocast (Q, V and the policy mean are
     its outputs)."""
 
-    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int):
+    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int) -> None:
         super().__init__(nn.Linear(in_dim, hidden_dim), nn.ReLU(inplace=True),
                          nn.Linear(hidden_dim, hidden_dim), nn.ReLU(inplace=True),
                          nn.Linear(hidden_dim, out_dim))
@@ -127,7 +127,7 @@ class MLP(nn.Sequential):
 class TruncatedNormal(torch.distributions.Normal):
     """Normal clipped to [low, high] with a straight-through gradient; noise optionally clipped (DrQ-v2)."""
 
-    def __init__(self, loc: Tensor, scale: Tensor, low: float = -1.0, high: float = 1.0, eps: float = 1e-6):
+    def __init__(self, loc: Tensor, scale: Tensor, low: float = -1.0, high: float = 1.0, eps: float = 1e-6) -> None:
         super().__init__(loc, scale, validate_args=False)
         self.low, self.high, self.eps = low, high, eps
 
@@ -146,7 +146,7 @@ class TruncatedNormal(torch.distributions.Normal):
 class Actor(nn.Module):
     """π(a | s[, c]): trunk(h), with the context c (a belief, SPEC §6) concatenated to its output when context_dim > 0."""
 
-    def __init__(self, repr_dim: int, action_dim: int, feature_dim: int, hidden_dim: int, context_dim: int = 0):
+    def __init__(self, repr_dim: int, action_dim: int, feature_dim: int, hidden_dim: int, context_dim: int = 0) -> None:
         super().__init__()
         self.trunk = trunk(repr_dim, feature_dim)
         self.policy = MLP(feature_dim + context_dim, hidden_dim, action_dim)
@@ -160,7 +160,7 @@ class Actor(nn.Module):
 class Critic(nn.Module):
     """Twin Q(s[, c], a) on one trunk; the context joins the trunk output z before the action does."""
 
-    def __init__(self, repr_dim: int, action_dim: int, feature_dim: int, hidden_dim: int, context_dim: int = 0):
+    def __init__(self, repr_dim: int, action_dim: int, feature_dim: int, hidden_dim: int, context_dim: int = 0) -> None:
         super().__init__()
         self.trunk = trunk(repr_dim, feature_dim)
         self.q1 = MLP(feature_dim + context_dim + action_dim, hidden_dim, 1)
@@ -183,7 +183,7 @@ def with_context(z: Tensor, context: Tensor | None) -> Tensor:
 class OnlineLatent(nn.Module):
     """uint8 obs → critic-trunk latent z: the state the representation losses act on (SPEC §2)."""
 
-    def __init__(self, encoder: Encoder, critic_trunk: nn.Module):
+    def __init__(self, encoder: Encoder, critic_trunk: nn.Module) -> None:
         super().__init__()
         self.encoder, self.trunk = encoder, critic_trunk
 

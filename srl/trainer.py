@@ -6,6 +6,7 @@ import sys
 import time
 from collections import defaultdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -24,6 +25,9 @@ from srl.replay import ReplayBuffer, ReplayLoader
 from srl.signals import StopSignals
 from srl.tasks import Task, TaskFamily, make_family
 
+if TYPE_CHECKING:
+    import gymnasium as gym
+
 MAX_ENV_FAULTS_IN_A_ROW = 3
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
@@ -32,7 +36,7 @@ PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
 AGENTS: dict[str, type[DrQV2Agent]] = {"drqv2": DrQV2Agent, "drm": DrMAgent}
 
 
-def belief_state_dim(cfg: TrainConfig, env) -> int:
+def belief_state_dim(cfg: TrainConfig, env: gym.Env) -> int:
     """The size of the env state the belief reads (belief.input=state), else 0."""
     reads_state = cfg.is_meta and cfg.belief.name != "none" and cfg.belief.input == "state"
     return len(env.unwrapped.state()) if reads_state else 0
@@ -132,7 +136,7 @@ class EnvironmentFault(RuntimeError):
 class Trainer:
     """Runs one training job in `run_dir`, resuming from its checkpoint when one is there."""
 
-    def __init__(self, cfg: TrainConfig, run_dir: Path, config_yaml: str):
+    def __init__(self, cfg: TrainConfig, run_dir: Path, config_yaml: str) -> None:
         self.cfg, self.run_dir, self.config_yaml = cfg, run_dir, config_yaml
         keep_freed_memory()  # ~25-35% of an update's time on CPU is page faults otherwise (srl.agent)
         random.seed(cfg.seed)

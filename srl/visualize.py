@@ -5,12 +5,17 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, NamedTuple
+from typing import TYPE_CHECKING, Iterator, NamedTuple
 
 import numpy as np
 import torch
 from matplotlib.figure import Figure
 from torch import Tensor
+
+if TYPE_CHECKING:  # annotations only
+    import gymnasium as gym
+
+    from srl.agent import DrQV2Agent
 
 SALIENCY_COLOUR = np.array([0.0, 255.0, 0.0])  # green regions of interest, as in the paper's Fig. 9
 
@@ -46,7 +51,7 @@ def discounted_return_to_go(rewards: np.ndarray, discount: float) -> np.ndarray:
     return out
 
 
-def collect_rollouts(env, agent, episodes: int, step: int, discount: float) -> Rollouts:
+def collect_rollouts(env: gym.Env, agent: DrQV2Agent, episodes: int, step: int, discount: float) -> Rollouts:
     """Run `episodes` episodes with the policy mean, keeping every state acted in."""
     obs_list, episode, steps, rtg = [], [], [], []
     for ep in range(episodes):
@@ -64,7 +69,7 @@ def collect_rollouts(env, agent, episodes: int, step: int, discount: float) -> R
 
 
 @torch.no_grad()
-def encode(agent, obs: np.ndarray, batch_size: int = 256) -> Tensor:
+def encode(agent: DrQV2Agent, obs: np.ndarray, batch_size: int = 256) -> Tensor:
     """Critic-trunk latents z (N, d) of uint8 observations, unaugmented, in fp32 on the CPU."""
     chunks = [agent.online(torch.as_tensor(obs[s:s + batch_size], device=agent.device)).float().cpu()
               for s in range(0, len(obs), batch_size)]
@@ -120,7 +125,7 @@ def first_occurrences(obs: np.ndarray) -> np.ndarray:
     return np.sort(first)
 
 
-def value_gradient(agent, obs: np.ndarray) -> Tensor:
+def value_gradient(agent: DrQV2Agent, obs: np.ndarray) -> Tensor:
     """∂ min(Q1, Q2)(s, π(s)) / ∂s for uint8 states (B, 3k, H, W), per raw 0–255 pixel value, all channels, with
     the action π(s) (policy mean) held fixed."""
     x = torch.as_tensor(obs, device=agent.device).float().requires_grad_(True)
@@ -137,7 +142,7 @@ def value_gradient(agent, obs: np.ndarray) -> Tensor:
     return grad
 
 
-def saliency(agent, obs: np.ndarray) -> np.ndarray:
+def saliency(agent: DrQV2Agent, obs: np.ndarray) -> np.ndarray:
     """Saliency maps (B, H, W) in [0, 1]: |value gradient| over the newest frame, max over its RGB, per-map max = 1."""
     grad = value_gradient(agent, obs)[:, -3:].abs().amax(dim=1)
     scale = grad.flatten(1).amax(dim=1).clamp_min(1e-12)
@@ -203,8 +208,8 @@ def plot_pca(points: np.ndarray, ratio: np.ndarray, return_to_go: np.ndarray, di
     fig.savefig(path, dpi=100)
 
 
-def visualize(env, agent, out_dir: Path, step: int, discount: float, episodes: int, pairs: int, min_gap: int,
-              saliency_states: int, header: dict) -> dict:
+def visualize(env: gym.Env, agent: DrQV2Agent, out_dir: Path, step: int, discount: float, episodes: int, pairs: int,
+              min_gap: int, saliency_states: int, header: dict) -> dict:
     """Roll out, write closest_pairs.png, saliency.png, latent_pca.png and viz.json into out_dir; return viz.json."""
     out_dir.mkdir(parents=True, exist_ok=True)
     rollouts = collect_rollouts(env, agent, episodes, step, discount)

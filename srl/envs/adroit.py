@@ -18,7 +18,7 @@ IDS = {"pen": "AdroitHandPen", "hammer": "AdroitHandHammer", "door": "AdroitHand
 class AdroitEnv(PixelEnv):
     """An Adroit task; reward_mode sparse selects the *Sparse-v1 id."""
 
-    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
+    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int) -> None:
         base = IDS[task.name.split("/", 1)[1]]
         env_id = f"{base}Sparse-v1" if task.reward_mode == "sparse" else f"{base}-v1"
         self._env = gym.make(env_id, render_mode="rgb_array", width=task.image_size, height=task.image_size,

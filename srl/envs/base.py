@@ -32,7 +32,7 @@ class PixelEnv(gym.Env):
     defines_success = True  # info carries "success" only for suites that define it (not DMC)
 
     def __init__(self, action_dim: int, image_size: int, action_repeat: int, episode_frames: int,
-                 seed: int | None = None):
+                 seed: int | None = None) -> None:
         self.frame_shape = (3, image_size, image_size)
         self.observation_space = gym.spaces.Box(0, 255, self.frame_shape, np.uint8)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (action_dim,), np.float32)

@@ -26,7 +26,7 @@ class DMCEnv(PixelEnv):
 
     defines_success = False
 
-    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int, load: tuple[str, str] | None = None):
+    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int, load: tuple[str, str] | None = None) -> None:
         """`load` = the dm_control (domain, task) to build when task.name is not one (the meta-RL tasks)."""
         domain, name = load or split_name(task.name.split("/", 1)[1])
         self._env = suite.load(domain, name, task_kwargs={"random": seed, "time_limit": float("inf")})
@@ -80,7 +80,7 @@ class CheetahVelEnv(DMCEnv):
     """`dmc/cheetah_vel`: dm_control's cheetah (the `run` task's physics and initial state) with reward
     srl.tasks.CheetahVelocity.reward(v, v*) = −|v − v*| per simulator step, v* from set_task({"velocity": v*})."""
 
-    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
+    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int) -> None:
         super().__init__(task, render, seed, load=("cheetah", "run"))
         self.velocity = self._next_velocity = float(_first_train_task("dmc/cheetah_vel")["velocity"])
 
@@ -104,7 +104,7 @@ class ReacherGoalEnv(DMCEnv):
     """`dmc/reacher_goal`: dm_control's reacher_easy with its target, hidden from the pixels, put at the task's (x, y)
     at every reset instead of dm_control's random position (the arm's initial joint angles stay random)."""
 
-    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
+    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int) -> None:
         # reacher_easy: target sphere size 0.05, so the sparse reward tolerance(finger-to-target distance,
         # (0, 0.05 + 0.01)) of dm_control's reacher is unchanged.
         super().__init__(task, render, seed, load=("reacher", "easy"))

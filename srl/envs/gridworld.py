@@ -28,7 +28,7 @@ class GridWorld(PixelEnv):
 
     def __init__(self, size: int, episode_steps: int, image_size: int = 84, goals: Sequence[Cell] | None = None,
                  start: Cell = (0, 0), step_penalty: float = 0.0, terminate_on_goal: bool = True,
-                 dead_zone: float = 0.3, seed: int | None = None, action_repeat: int = 1):
+                 dead_zone: float = 0.3, seed: int | None = None, action_repeat: int = 1) -> None:
         """episode_steps counts moves (simulator steps): an agent step repeats its move action_repeat times."""
         self.size = size
         self.start = tuple(start)

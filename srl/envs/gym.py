@@ -15,7 +15,7 @@ class GymEnv(PixelEnv):
 
     defines_success = False  # Gymnasium has no common success flag
 
-    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
+    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int) -> None:
         env_id = task.name.split("/", 1)[1]
         size = task.image_size
         kwargs = {"render_mode": "rgb_array", "max_episode_steps": task.episode_frames, "disable_env_checker": True}

@@ -22,7 +22,7 @@ def upright(frame: np.ndarray) -> np.ndarray:
 class MetaWorldEnv(PixelEnv):
     """One Meta-World v3 task; reward dense (v3 shaped) or sparse (1 on a success step)."""
 
-    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
+    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int) -> None:
         name = task.name.split("/", 1)[1]
         self._env = gym.make("Meta-World/MT1", env_name=f"{name}-v3", seed=seed, camera_name=task.camera or "corner2",
                              render_mode="rgb_array", width=task.image_size, height=task.image_size,
@@ -94,7 +94,7 @@ class MetaWorldTaskEnv(MetaWorldEnv):
     """`metaworld/ml1-<task>` / `metaworld/ml10`: one raw Meta-World v3 env set to a benchmark task (goal hidden
     from the state, as in ML1/ML10; the pixels show what the scene shows); set_task takes effect at the next reset()."""
 
-    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
+    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int) -> None:
         # Rendered as MetaWorldEnv: the task's camera (corner2), rotated upright, image_size square.
         self._camera = task.camera or "corner2"
         self._image_size, self._fast = task.image_size, render.fast

@@ -4,6 +4,10 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # mujoco may be imported only after setup_gl has chosen the backend
+    import mujoco
 
 BACKENDS = ("egl", "osmesa")
 # The shared libraries PyOpenGL/MuJoCo load for each backend; the probe opens the same ones.
@@ -107,12 +111,12 @@ def setup_gl(backend: str = "auto") -> str:
         f"Install the Debian packages that provide one:\n{fixes}")
 
 
-def make_fast(model) -> None:
+def make_fast(model: mujoco.MjModel) -> None:
     """Drop multisampling; must run before the model's GL context is made (MSAA is fixed then)."""
     model.vis.quality.offsamples = 0
 
 
-def fast_scene(scene) -> None:
+def fast_scene(scene: mujoco.MjvScene) -> None:
     """Turn off shadows and reflections: ~10x cheaper on software GL, small change to the picture."""
     import mujoco
 

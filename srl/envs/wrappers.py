@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from collections import deque
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -10,7 +11,7 @@ import numpy as np
 class FrameStack(gym.Wrapper):
     """Stacks the last k frames along channels; reset fills the stack with the first frame."""
 
-    def __init__(self, env: gym.Env, k: int):
+    def __init__(self, env: gym.Env, k: int) -> None:
         super().__init__(env)
         self.k = k
         self.frame_shape = env.unwrapped.frame_shape
@@ -21,7 +22,7 @@ class FrameStack(gym.Wrapper):
     def _obs(self) -> np.ndarray:
         return np.concatenate(self._frames, axis=0)
 
-    def reset(self, **kwargs) -> tuple[np.ndarray, dict]:
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict]:
         frame, info = self.env.reset(**kwargs)
         for _ in range(self.k):
             self._frames.append(frame)
