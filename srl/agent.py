@@ -184,7 +184,8 @@ class DrQV2Agent:
                 z=z.float(), z_bar=z_bar.float(), obs=obs, action=action,
                 reward=seq_reward[:, :1] if seq_reward is not None else batch["reward"],
                 seq_action=batch.get("seq_action"), seq_reward=seq_reward, seq_mask=batch.get("seq_mask"),
-                seq_next_obs=seq_next_obs if self.aux.seq_obs else None, encode=self._encode, dynamics=self.dynamics, gamma=self.task.discount)
+                seq_next_obs=seq_next_obs if self.aux.seq_obs else None, encode=self._encode, dynamics=self.dynamics,
+                gamma=self.task.discount)
             aux_loss, aux_metrics = self.aux(ctx)
         loss = critic_loss + self.aux_coef * aux_loss.float()
         opts = [self.encoder_opt, self.critic_opt] + ([self.aux_opt] if self.aux_opt else [])

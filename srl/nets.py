@@ -144,7 +144,8 @@ class TruncatedNormal(torch.distributions.Normal):
 
 
 class Actor(nn.Module):
-    """π(a | s[, c]): trunk(h), with the context c (a belief, SPEC §6) concatenated to its output when context_dim > 0."""
+    """π(a | s[, c]): trunk(h), with the context c (a belief, SPEC §6) concatenated to its output when
+    context_dim > 0."""
 
     def __init__(self, repr_dim: int, action_dim: int, feature_dim: int, hidden_dim: int, context_dim: int = 0) -> None:
         super().__init__()

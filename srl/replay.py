@@ -107,7 +107,8 @@ class ReplayBuffer:
         if self._pending is None:
             raise RuntimeError("add() before add_first()")
         if self.meta and set(meta) != set(META_FIELDS) or not self.meta and meta:
-            raise ValueError(f"add() takes {sorted(META_FIELDS) if self.meta else 'no'} meta fields, got {sorted(meta)}")
+            raise ValueError(f"add() takes {sorted(META_FIELDS) if self.meta else 'no'} meta fields, "
+                             f"got {sorted(meta)}")
         self._pending["action"].append(np.asarray(action, np.float32).reshape(self.action_dim))
         self._pending["reward"].append(reward)
         self._pending["discount"].append(discount)
@@ -486,8 +487,8 @@ class ReplayBuffer:
 class ReplayLoader:
     """Samples batches ahead in a daemon thread; next() gives a dict of torch tensors on `device`."""
 
-    def __init__(self, replay: ReplayBuffer, batch_size: int, seed: int, device: str | torch.device,
-                 prefetch: int = 2, sample: Callable[[np.random.Generator], dict[str, np.ndarray]] | None = None) -> None:
+    def __init__(self, replay: ReplayBuffer, batch_size: int, seed: int, device: str | torch.device, prefetch: int = 2,
+                 sample: Callable[[np.random.Generator], dict[str, np.ndarray]] | None = None) -> None:
         self.device = torch.device(device)
         self._cuda = self.device.type == "cuda"
         self._queue: queue.Queue = queue.Queue(maxsize=prefetch)

@@ -328,7 +328,8 @@ class Trainer:
                     last_skipped = self.agent.skipped_updates
                     if consecutive_skips >= 10:
                         raise NonFiniteError(f"{consecutive_skips} consecutive updates had a non-finite loss or "
-                                             f"gradient; stopped. The last good checkpoint is {self.run_dir / CHECKPOINT}.")
+                                             f"gradient; stopped. The last good checkpoint is "
+                                             f"{self.run_dir / CHECKPOINT}.")
                 try:
                     obs, reward, terminated, truncated, info = self.env.step(action)
                 except Exception as error:  # a simulator fault (e.g. MuJoCo instability) must not end the run

@@ -216,7 +216,8 @@ def test_beliefs_recomputed_at_sample_time_equal_the_running_belief(name):
             for _ in range(length):
                 online[(meta_id, step)] = torch.cat(learner.head.belief(state), -1)
                 reward, value = truth[(meta_id, step)]
-                z, z_next = encode_stub(torch.tensor(frame(value))[None]), encode_stub(torch.tensor(frame(value + 1))[None])
+                z = encode_stub(torch.tensor(frame(value))[None])
+                z_next = encode_stub(torch.tensor(frame(value + 1))[None])
                 state, _ = learner.head.step(state, z, torch.full((1, 2), step / 100), torch.tensor([[reward]]), z_next)
                 step += 1
     batch = torch_batch(replay)

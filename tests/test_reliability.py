@@ -267,7 +267,8 @@ class FaultyEnv:
 def faulty_make_env(monkeypatch, fail_at) -> None:
     real = trainer_module.make_env
     FaultyEnv.calls = 0
-    monkeypatch.setattr(trainer_module, "make_env", lambda task, render, seed: FaultyEnv(real(task, render, seed), fail_at))
+    monkeypatch.setattr(trainer_module, "make_env",
+                        lambda task, render, seed: FaultyEnv(real(task, render, seed), fail_at))
 
 
 def test_env_faults_discard_the_episode_rebuild_and_continue(tmp_path, monkeypatch):

@@ -91,7 +91,7 @@ class GMMBelief(RecurrentBelief):
     @torch.no_grad()
     def imaginary_rewards(self, seq: Transitions, mask: Tensor, y: Tensor) -> Tensor:
         """SDVT virtual training: real transitions (B, L, ·), one fixed composition ỹ (B, K) per row -> r̃ (B, L, 1);
-        autoregressive: r̃_t = r̂(z̃_t, z_t, a_t, z_{t+1}), z̃_t ~ q(z | h̃_t, ỹ), h̃_t summarising (a, r̃, z_next)_{<t}."""
+        autoregressive: r̃_t = r̂(z̃_t, z_t, a_t, z_{t+1}), z̃_t ~ q(z | h̃_t, ỹ), h̃_t of (a, r̃, z_next)_{<t}."""
         h = self.rnn.init(mask.shape[0], mask.device)  # h̃ of the relabeled prefix; the decoder's dropout stays on
         rewards = []
         for t in range(mask.shape[1]):

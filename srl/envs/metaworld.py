@@ -140,6 +140,7 @@ class MetaWorldTaskEnv(MetaWorldEnv):
             self._env.seed(seed)
         self._env.reset()
 
+
 def make(task: TaskConfig, render: RenderConfig, seed: int) -> PixelEnv:
     name = task.name.split("/", 1)[1]
     if name == "ml10" or name.startswith("ml1-"):
