@@ -59,7 +59,7 @@ class Logger:
     """train.csv (one row per episode), eval.csv (one per evaluation), update.csv (averaged update metrics),
     faults.csv (environment faults)."""
 
-    def __init__(self, run_dir: Path, config: dict, wandb_cfg: WandbConfig, resume_frame: int | None = None):
+    def __init__(self, run_dir: Path, config: dict, wandb_cfg: WandbConfig, resume_frame: int | None = None) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
         self.csv = {kind: CSVLog(run_dir / f"{kind}.csv") for kind in ("train", "eval", "update", "faults")}

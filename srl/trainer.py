@@ -6,6 +6,7 @@ import sys
 import time
 from collections import defaultdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -24,6 +25,9 @@ from srl.replay import ReplayBuffer, ReplayLoader
 from srl.signals import StopSignals
 from srl.tasks import Task, TaskFamily, make_family
 
+if TYPE_CHECKING:
+    import gymnasium as gym
+
 MAX_ENV_FAULTS_IN_A_ROW = 3
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
@@ -32,7 +36,7 @@ PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
 AGENTS: dict[str, type[DrQV2Agent]] = {"drqv2": DrQV2Agent, "drm": DrMAgent}
 
 
-def belief_state_dim(cfg: TrainConfig, env) -> int:
+def belief_state_dim(cfg: TrainConfig, env: gym.Env) -> int:
     """The size of the env state the belief reads (belief.input=state), else 0."""
     reads_state = cfg.is_meta and cfg.belief.name != "none" and cfg.belief.input == "state"
     return len(env.unwrapped.state()) if reads_state else 0
@@ -98,11 +102,8 @@ def _flatten(tree: dict, prefix: str = "") -> dict[str, object]:
 
 
 def load_agent_state(agent: DrQV2Agent, payload: dict, config_yaml: str, path: Path) -> None:
-    """Load a checkpoint's weights, refusing one of another architecture with the differing tensors named.
-
-    (Reliability fix: a checkpoint with e.g. another agent.hidden_dim used to fail with torch's raw size-mismatch
-    RuntimeError and a traceback.)
-    """
+    """Load a checkpoint's weights; one of another architecture (e.g. another agent.hidden_dim) is refused by a
+    CheckpointError naming the differing tensors, not torch's raw size-mismatch RuntimeError and a traceback."""
     state = payload["agent"]
     mine = {name: module.state_dict() for name, module in agent.modules().items()}
     theirs = state.get("modules", {})
@@ -135,7 +136,7 @@ class EnvironmentFault(RuntimeError):
 class Trainer:
     """Runs one training job in `run_dir`, resuming from its checkpoint when one is there."""
 
-    def __init__(self, cfg: TrainConfig, run_dir: Path, config_yaml: str):
+    def __init__(self, cfg: TrainConfig, run_dir: Path, config_yaml: str) -> None:
         self.cfg, self.run_dir, self.config_yaml = cfg, run_dir, config_yaml
         keep_freed_memory()  # ~25-35% of an update's time on CPU is page faults otherwise (srl.agent)
         random.seed(cfg.seed)
@@ -165,7 +166,7 @@ class Trainer:
         self.elapsed = 0.0  # training seconds before this process (resumed runs)
         self.last_eval_step = -1
         self.env_faults = self.env_faults_in_a_row = 0
-        # Reliability fix: temporary files of writes a crash interrupted were left behind (replay ones piled up).
+        # Writes a crash interrupted leave temporary files behind, which would pile up (replay ones above all).
         # A complete .checkpoint.pt.new not yet rotated in is dropped too: the run resumes from the rotated ones.
         for stale in run_dir.glob(f".*{CHECKPOINT}.new*"):
             stale.unlink(missing_ok=True)
@@ -174,11 +175,11 @@ class Trainer:
         if checkpoint is not None:
             self._resume(checkpoint)
         elif self.replay.save_dir is not None:
-            # Reliability fix: a run killed before its first checkpoint restarts from step 0, so the episodes it
-            # saved are dropped (as its log rows are below) instead of lingering outside the buffer.
+            # A run killed before its first checkpoint restarts from step 0, so the episodes it saved are dropped
+            # (as its log rows are below) instead of lingering outside the buffer.
             self.replay.delete_saved_episodes()
-        # resume_frame -1 on a fresh start drops rows a run killed before its first checkpoint had logged (they
-        # used to be kept, so the restarted run duplicated eval frame 0 and episodes 1, 2, ...).
+        # resume_frame -1 on a fresh start drops rows a run killed before its first checkpoint had logged; kept,
+        # they would duplicate the restarted run's eval frame 0 and episodes 1, 2, ...
         self.logger = Logger(run_dir, OmegaConf.to_container(OmegaConf.create(config_yaml)), cfg.wandb,
                              resume_frame=self.frame if checkpoint is not None else -1)
         self.loader: ReplayLoader | None = None
@@ -224,8 +225,8 @@ class Trainer:
         self.meta_episode = int(payload.get("meta_episode", 0))
         if self.replay.save_dir is not None:
             self.replay.load()
-            # Reliability fix: episodes evicted just before a crash could delete them no longer fit; without this
-            # they stayed on disk forever, outside the buffer.
+            # Episodes evicted just before a crash could delete them no longer fit; without this they would stay on
+            # disk forever, outside the buffer.
             self.replay.delete_files_older_than_loaded()
             # Rollouts stored after the checkpoint keep their meta-episode ids: new ids start after them.
             self.meta_episode = max(self.meta_episode, self.replay.max_meta_id() + 1)
@@ -243,7 +244,7 @@ class Trainer:
         save_checkpoint(tmp, payload)
         if latest.exists() and not self._latest_is_torn:
             latest.replace(self.run_dir / PREVIOUS_CHECKPOINT)
-        # Reliability fix: a torn checkpoint.pt we resumed past is replaced, never rotated over the good
+        # A torn checkpoint.pt we resumed past is replaced, never rotated over the good
         # checkpoint.prev.pt (which would leave no usable fallback until the next save).
         tmp.replace(latest)
         self._latest_is_torn = False
@@ -281,7 +282,7 @@ class Trainer:
         total_frames = cfg.frames
         repeat = cfg.task.action_repeat
         seed_steps = cfg.agent.num_seed_frames // repeat
-        # At least one step: intervals shorter than action_repeat frames used to raise ZeroDivisionError.
+        # At least one step: an interval shorter than action_repeat frames would be 0 steps (ZeroDivisionError).
         eval_every = max(cfg.eval_every_frames // repeat, 1)
         ckpt_every = max(cfg.checkpoint_every_frames // repeat, 1)
         self.start_time = time.time()
@@ -327,7 +328,8 @@ class Trainer:
                     last_skipped = self.agent.skipped_updates
                     if consecutive_skips >= 10:
                         raise NonFiniteError(f"{consecutive_skips} consecutive updates had a non-finite loss or "
-                                             f"gradient; stopped. The last good checkpoint is {self.run_dir / CHECKPOINT}.")
+                                             f"gradient; stopped. The last good checkpoint is "
+                                             f"{self.run_dir / CHECKPOINT}.")
                 try:
                     obs, reward, terminated, truncated, info = self.env.step(action)
                 except Exception as error:  # a simulator fault (e.g. MuJoCo instability) must not end the run
@@ -385,11 +387,8 @@ class Trainer:
             self.close()
 
     def _recover_env(self, error: Exception) -> np.ndarray:
-        """Discard the partial episode, rebuild the environment and start a new episode; stop if it keeps failing.
-
-        Reliability fixes: the run stops at the MAX_ENV_FAULTS_IN_A_ROW-th failure in a row (it used to allow one
-        more), and a rebuild or reset that fails counts as one more fault instead of escaping as a traceback.
-        """
+        """Discard the partial episode, rebuild the env and start a new episode; stop at the MAX_ENV_FAULTS_IN_A_ROW-th
+        failure in a row (not one later). A failed rebuild or reset counts as one more fault."""
         self.replay.discard_episode()
         while True:
             self.env_faults += 1
@@ -412,7 +411,7 @@ class Trainer:
             try:
                 self.env = make_env(self.cfg.task, self.cfg.render, self.cfg.seed + 1000 * self.env_faults)
                 return self._begin_episode()
-            except Exception as rebuild_error:
+            except Exception as rebuild_error:  # one more fault (the next iteration) rather than a traceback
                 error = rebuild_error
 
     def _begin_episode(self, seed: int | None = None) -> np.ndarray:
@@ -448,10 +447,8 @@ class Trainer:
         return self.agent.imaginary_task({k: torch.as_tensor(v, device=self.agent.device) for k, v in sources.items()})
 
     def _store_transition(self, action: np.ndarray, reward: float, discount: float, obs: np.ndarray) -> float:
-        """Into the replay (with the meta-episode fields) and, for a belief agent, into the running belief.
-
-        Returns the reward stored: in an imaginary meta-episode, the imaginary task's instead of the env's.
-        """
+        """Into the replay (with the meta-episode fields) and, for a belief agent, into the running belief; returns the
+        reward stored: in an imaginary meta-episode, the imaginary task's instead of the env's."""
         if self.family is None:
             self.replay.add(action, reward, discount, obs[-3:])
             return reward

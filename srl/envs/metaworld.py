@@ -23,7 +23,7 @@ def upright(frame: np.ndarray) -> np.ndarray:
 class MetaWorldEnv(PixelEnv):
     """One Meta-World v3 task; reward dense (v3 shaped) or sparse (1 on a success step)."""
 
-    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
+    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int) -> None:
         name = task.name.split("/", 1)[1]
         self._env = gym.make("Meta-World/MT1", env_name=f"{name}-v3", seed=seed, camera_name=task.camera or "corner2",
                              render_mode="rgb_array", width=task.image_size, height=task.image_size,
@@ -93,14 +93,10 @@ def default_params(name: str) -> dict[str, Any]:
 
 class MetaWorldTaskEnv(MetaWorldEnv):
     """`metaworld/ml1-<task>` / `metaworld/ml10`: one raw Meta-World v3 env set to a benchmark task (goal hidden
-    from the state, as in ML1/ML10, and its marker sites from the pixels). Rendering as MetaWorldEnv: the
-    task's camera (corner2), rotated upright, image_size square.
+    from the state, as in ML1/ML10, and its marker sites from the pixels); set_task takes effect at the next reset()."""
 
-    set_task(params) takes effect at the next reset(): the benchmark is built (cached per process), and where the
-    task's env class differs from the current one (ML10) the env is rebuilt and the old one's renderer freed.
-    """
-
-    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int):
+    def __init__(self, task: TaskConfig, render: RenderConfig, seed: int) -> None:
+        # Rendered as MetaWorldEnv: the task's camera (corner2), rotated upright, image_size square.
         self._camera = task.camera or "corner2"
         self._image_size, self._fast = task.image_size, render.fast
         self._episode_frames = task.episode_frames
@@ -133,6 +129,8 @@ class MetaWorldTaskEnv(MetaWorldEnv):
         self._pending = dict(params)
 
     def _reset_sim(self, seed: int | None) -> None:
+        # The benchmark is built once per process (cached); where the task's env class differs from the current one
+        # (ML10) the env is rebuilt and the old one's renderer freed.
         if self._pending is not None:
             task = resolve(self._pending)
             cls = metaworld.ALL_V3_ENVIRONMENTS[task.env_name]
@@ -145,6 +143,7 @@ class MetaWorldTaskEnv(MetaWorldEnv):
             self._env_seed = seed
             self._env.seed(seed)
         self._env.reset()
+
 
 def make(task: TaskConfig, render: RenderConfig, seed: int) -> PixelEnv:
     name = task.name.split("/", 1)[1]
