@@ -283,7 +283,7 @@ def register_configs(extra_tasks: tuple[str, ...] = ()) -> None:
 
 
 def group_config(cfg: Any, registry: dict[str, tuple[type, Any]], group: str) -> tuple[Any, Any]:
-    """(cfg as its validated schema dataclass, what `registry` builds for cfg.name); cfg: dataclass, DictConfig or dict."""
+    """cfg (a dataclass, DictConfig or dict) as its validated schema, and what `registry` builds for cfg.name."""
     from dataclasses import is_dataclass
 
     from omegaconf import OmegaConf
