@@ -8,8 +8,8 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
-from srl.belief import (IMAGINERS, REGISTRY, BeliefConfig, GMMConfig, LDMConfig, RunningNorm, Transitions,
-                        make_belief, make_imaginer)
+from srl.belief import (IMAGINERS, REGISTRY, BeliefConfig, BeliefHead, GMMConfig, LDMConfig, RunningNorm,
+                        Transitions, make_belief, make_imaginer)
 from srl.belief.gmm import kl_to_uniform, occupancy_coefficients
 from srl.belief.imagine import ImagineConfig
 import srl.belief.ldm as ldm_module
@@ -406,3 +406,21 @@ def test_every_yaml_composes_and_builds(hydra_group, group, registry):
         assert (built is None) if built_cls is None else (type(built) is built_cls)
     with pytest.raises(ConfigCompositionException):
         hydra_group(group, f"+{group}={name}", f"{group}.typo=1")
+
+
+def test_a_head_without_its_elbo_terms_is_refused_when_built():
+    class NoElbo(BeliefHead):
+        def init(self, batch, device="cpu"):
+            return torch.zeros(batch, 2)
+
+        def belief(self, state):
+            return state, state
+
+        def step(self, state, z, action, reward, z_next, mask=None):
+            return state, (state, state)
+
+        def states(self, seq, mask):
+            return torch.zeros(*mask.shape[:1], mask.shape[1] + 1, 2)
+
+    with pytest.raises(TypeError, match="elbo_terms"):
+        NoElbo(BeliefConfig(), D, A, 0.5)

@@ -8,7 +8,7 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from torch import nn
 
-from srl.losses import REGISTRY, AuxConfig, AuxContext, latent_diagnostics, make_aux
+from srl.losses import REGISTRY, AuxConfig, AuxContext, AuxLoss, latent_diagnostics, make_aux
 from srl.config import register_configs
 from srl.losses.dbc import DBCConfig
 from srl.losses.distances import gaussian_w2
@@ -124,3 +124,11 @@ def test_srl_preset_and_typos(hydra_aux):
         hydra_aux("+aux=srl", "aux.horizon=two")
     with pytest.raises(ValueError, match="aux.mu_c"):
         make_aux(hydra_aux("+aux=srl", "aux.mu_c=0"), 50, 6, nn.Identity())
+
+
+def test_a_loss_without_forward_is_refused_when_built():
+    class NoForward(AuxLoss):
+        pass
+
+    with pytest.raises(TypeError, match="forward"):
+        NoForward(AuxConfig(), 50, 6, nn.Identity())

@@ -11,7 +11,7 @@ import torch
 
 from srl.belief import IMAGINERS, ImagineConfig, make_learner
 from srl.belief import REGISTRY as BELIEF_HEADS
-from srl.belief.imagine import Imaginer
+from srl.belief.imagine import ImaginaryTask, Imaginer
 from srl.belief.learner import BeliefLearner
 from srl.replay import ReplayBuffer
 
@@ -241,11 +241,19 @@ def test_context_gradient_reaches_the_head_only_without_a_decoder():
     assert not ctx.next_context.requires_grad
 
 
+class ConstantTask(ImaginaryTask):
+    def reward(self, z, action, z_next):
+        return 1.0
+
+
 class ConstantImaginer(Imaginer):
     """r̃ = 1 on every real transition: makes the relabelled n-step reward checkable by hand."""
 
     def __call__(self, seq, mask, sources=None, sources_mask=None):
         return mask.unsqueeze(-1).clone()
+
+    def task(self, sources=None, sources_mask=None):
+        return ConstantTask()
 
 
 def test_imaginary_rows_get_relabelled_rewards_and_never_train_the_head():

@@ -5,6 +5,7 @@ Prefix index t ∈ 0..L is the belief after t transitions; 0 is the prior.
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any, Optional
 
@@ -76,7 +77,7 @@ def hold_last(values: Tensor, mask: Tensor) -> Tensor:
     return values.gather(1, last.unsqueeze(-1).expand(-1, -1, values.shape[-1]))
 
 
-class BeliefHead(nn.Module):
+class BeliefHead(nn.Module, ABC):
     """q(task | τ_:t) over all prefixes; loss() is its ELBO, with the reward decoder it owns when cfg.decoder."""
 
     def __init__(self, cfg: BeliefConfig, latent_dim: int, action_dim: int, p_drop: float) -> None:
@@ -96,30 +97,30 @@ class BeliefHead(nn.Module):
         x = torch.cat(belief, -1)
         return x.detach() if self.decoder is not None else x
 
+    @abstractmethod
     def init(self, batch: int, device: torch.device | str = "cpu") -> Any:
         """The state of B fresh meta-episodes (reset only at a meta-episode boundary)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def belief(self, state: Any) -> Belief:
         """The belief a state holds (of init(): the prior); elementwise over leading dims, as of states()."""
-        raise NotImplementedError
 
+    @abstractmethod
     def step(self, state: Any, z: Tensor, action: Tensor, reward: Tensor, z_next: Tensor,
              mask: Tensor | None = None) -> tuple[Any, Belief]:
         """One transition per row (z (B, D), action (B, A), reward (B, 1)); rows with mask 0 keep their state."""
-        raise NotImplementedError
 
+    @abstractmethod
     def states(self, seq: Transitions, mask: Tensor) -> Any:
         """The state after every prefix: mask (B, L) -> states with leading dims (B, L+1), index 0 init()'s."""
-        raise NotImplementedError
 
     def forward(self, seq: Transitions, mask: Tensor) -> Belief:
         """Beliefs after every prefix: mask (B, L) -> mu, logvar (B, L+1, d), index 0 the prior."""
         return self.belief(self.states(seq, mask))
 
+    @abstractmethod
     def elbo_terms(self, states: Any, prefix: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
         """Of states() at prefix indices (B, P): belief samples (B, P, d), regulariser (B, P), parts to log."""
-        raise NotImplementedError
 
     def loss(self, seq: Transitions, mask: Tensor, states: Any = None) -> tuple[Tensor, dict[str, Tensor]]:
         """Scalar −ELBO: Σ_j (r̂(b_t, z_j, a_j, z_{j+1}) − r_j)² over the whole meta-episode + regulariser, averaged

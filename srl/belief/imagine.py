@@ -6,6 +6,7 @@ here runs without grad, and the decoder's input dropout stays on while generatin
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import torch
@@ -42,15 +43,15 @@ def imaginary_rewards(decoder: RewardDecoder, beliefs: Tensor, seq: Transitions,
     return reward * mask.unsqueeze(-1)
 
 
-class ImaginaryTask:
+class ImaginaryTask(ABC):
     """The imaginary task of one collection meta-episode: a reward for each real transition, in their order."""
 
+    @abstractmethod
     def reward(self, z: Tensor, action: Tensor, z_next: Tensor) -> float:
         """r̃ of the next transition of the meta-episode (z (1, D), action (1, A), z_next (1, D))."""
-        raise NotImplementedError
 
 
-class Imaginer:
+class Imaginer(ABC):
     """Draws imaginary tasks and returns their rewards on real transitions of training tasks."""
 
     n_sources: int = 0  # meta-episodes of distinct training tasks the trainer must pass per relabeled row
@@ -61,11 +62,11 @@ class Imaginer:
         self.cfg = cfg
         self.head = head
 
+    @abstractmethod
     def __call__(self, seq: Transitions, mask: Tensor, sources: Transitions | None = None,
                  sources_mask: Tensor | None = None) -> Tensor:
         """Real transitions (B, L, ·), mask (B, L) [, sources (B, n, L, ·), mask (B, n, L)] -> r̃ (B, L, 1)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def task(self, sources: Transitions | None = None, sources_mask: Tensor | None = None) -> ImaginaryTask:
         """A new imaginary task [from source meta-episodes (1, n, L, ·), mask (1, n, L)] for a collection run."""
-        raise NotImplementedError

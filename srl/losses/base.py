@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Callable
 
@@ -41,7 +42,7 @@ class AuxContext:
     gamma: float
 
 
-class AuxLoss(nn.Module):
+class AuxLoss(nn.Module, ABC):
     """A representation loss; its parameters() are its own only, stepped by the agent's aux Adam (the agent's lr)."""
 
     seq_len: int = 0  # T: length of the action/reward/mask sequence the batch must carry
@@ -52,9 +53,9 @@ class AuxLoss(nn.Module):
         super().__init__()
         self.cfg = cfg
 
+    @abstractmethod
     def forward(self, ctx: AuxContext) -> tuple[Tensor, dict[str, float]]:
         """Scalar fp32 loss (weighted by cfg.coef in the agent) and metrics to log."""
-        raise NotImplementedError
 
     def after_update(self) -> None:
         """Called once after the optimiser steps, e.g. to move an EMA target."""
