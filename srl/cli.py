@@ -259,19 +259,10 @@ def evaluate(cfg: DictConfig) -> dict:
 def evaluate_meta(env: gym.Env, agent: DrQV2Agent, train_cfg: TrainConfig, cfg: EvalConfig, step: int,
                   video: Path | None) -> dict:
     """Meta-RL checkpoint: per split, the return/success of each rollout index and the tasks never solved."""
-    from srl.evaluate import run_meta_episodes
+    from srl.evaluate import run_meta_splits
     from srl.tasks import make_family
-    from srl.trainer import eval_tasks
 
     family = make_family(train_cfg.task.name, train_cfg.seed)
-    summary = {"rollouts": train_cfg.meta.rollouts, "repeats": cfg.meta_repeats}
-    for split in ("train", "test"):
-        tasks = eval_tasks(family, split, cfg.meta_tasks)
-        summary[split] = run_meta_episodes(env, agent, tasks, train_cfg.meta.rollouts, step,
-                                           video if split == "test" else None, cfg.policy == "sample",
-                                           cfg.meta_repeats)
-    # The last rollout is the headline (LDM, SDVT): what the agent does once it has explored.
-    summary["episode_reward"] = summary["test"]["return"][-1]
-    if "success" in summary["test"]:
-        summary["success_rate"] = summary["test"]["success"][-1]
-    return summary
+    return {"rollouts": train_cfg.meta.rollouts, "repeats": cfg.meta_repeats,
+            **run_meta_splits(env, agent, family, train_cfg.meta.rollouts, cfg.meta_tasks, step, video,
+                              cfg.policy == "sample", cfg.meta_repeats)}

@@ -12,7 +12,7 @@ if TYPE_CHECKING:  # annotations only: episodes need none of these modules at ru
     import gymnasium as gym
 
     from srl.agent import DrQV2Agent
-    from srl.tasks import Task
+    from srl.tasks import Task, TaskFamily
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int = 20, scale: int = 3) -> None:
@@ -108,4 +108,26 @@ def run_meta_episodes(env: gym.Env, agent: DrQV2Agent, tasks: list[Task], rollou
                "never_solved": int((~solved).sum())}
     if has_success:
         summary["success"] = successes.mean((0, 1)).tolist()
+    return summary
+
+
+def eval_tasks(family: TaskFamily, split: str, count: int) -> list[Task]:
+    """`count` tasks of a split evenly spaced over its pool (all of them for 0): the same ones at every eval."""
+    pool = family.tasks(split)
+    if count == 0 or count >= len(pool):
+        return pool
+    return [pool[i] for i in np.linspace(0, len(pool) - 1, count).round().astype(int)]
+
+
+def run_meta_splits(env: gym.Env, agent: DrQV2Agent, family: TaskFamily, rollouts: int, tasks_per_split: int,
+                    step: int, video_path: Path | None = None, sample: bool = False, repeats: int = 1) -> dict:
+    """run_meta_episodes on the "train" and "test" splits (video: the test split's), and the headline of both."""
+    summary = {split: run_meta_episodes(env, agent, eval_tasks(family, split, tasks_per_split), rollouts, step,
+                                        video_path if split == "test" else None, sample, repeats)
+               for split in ("train", "test")}
+    # The last rollout on the test tasks is the headline (LDM, SDVT): what the agent does once it has explored.
+    test = summary["test"]
+    summary.update(episode_reward=test["return"][-1], episode_length=test["length"])
+    if "success" in test:
+        summary["success_rate"] = test["success"][-1]
     return summary

@@ -19,11 +19,11 @@ from srl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_che
 from srl.config import TrainConfig
 from srl.drm import DrMAgent
 from srl.envs import make_env
-from srl.evaluate import env_state, run_episodes, run_meta_episodes
+from srl.evaluate import env_state, run_episodes, run_meta_splits
 from srl.logger import Logger
 from srl.replay import ReplayBuffer, ReplayLoader
 from srl.signals import StopSignals
-from srl.tasks import Task, TaskFamily, make_family
+from srl.tasks import Task, make_family
 
 if TYPE_CHECKING:
     import gymnasium as gym
@@ -52,19 +52,9 @@ def make_agent(cfg: TrainConfig, obs_shape: tuple[int, ...], action_dim: int, st
     return agent
 
 
-def eval_tasks(family: TaskFamily, split: str, count: int) -> list[Task]:
-    """`count` tasks of a split evenly spaced over its pool (all of them for 0): the same ones at every eval."""
-    pool = family.tasks(split)
-    if count == 0 or count >= len(pool):
-        return pool
-    return [pool[i] for i in np.linspace(0, len(pool) - 1, count).round().astype(int)]
-
-
-def meta_eval_row(summary: dict[str, dict], rollouts: int) -> dict[str, float]:
-    """eval.csv columns of a meta-RL eval: the headline (test, last rollout) as episode_reward/success_rate."""
-    row = {"episode_reward": summary["test"]["return"][-1], "episode_length": summary["test"]["length"]}
-    if "success" in summary["test"]:
-        row["success_rate"] = summary["test"]["success"][-1]
+def meta_eval_columns(summary: dict, rollouts: int) -> dict[str, float]:
+    """eval.csv's per-split columns of a meta-RL eval (run_meta_splits): each rollout's return/success, never solved."""
+    row = {}
     for split in ("train", "test"):
         for k in range(rollouts):
             row[f"{split}_return_r{k + 1}"] = summary[split]["return"][k]
@@ -256,11 +246,8 @@ class Trainer:
         if self.family is not None:
             # Meta-RL: one meta-episode per evaluation task of each split; num_eval_episodes caps nothing here.
             meta = self.cfg.meta
-            summary = {split: run_meta_episodes(self.eval_env, self.agent,
-                                                eval_tasks(self.family, split, meta.eval_tasks), meta.rollouts,
-                                                self.step, video if split == "test" else None, sample)
-                       for split in ("train", "test")}
-            summary = meta_eval_row(summary, meta.rollouts)
+            summary = run_meta_splits(self.eval_env, self.agent, self.family, meta.rollouts, meta.eval_tasks,
+                                      self.step, video, sample)
         else:
             summary = run_episodes(self.eval_env, self.agent, self.cfg.num_eval_episodes, self.step, video, sample)
         row = {"frame": self.frame, "step": self.step, "episode": self.episode,
@@ -268,7 +255,8 @@ class Trainer:
                "total_time": self._total_time()}
         if "success_rate" in summary:
             row["success_rate"] = summary["success_rate"]
-        row.update({k: v for k, v in summary.items() if k.startswith(("train_", "test_"))})
+        if self.family is not None:
+            row.update(meta_eval_columns(summary, self.cfg.meta.rollouts))
         self.logger.log("eval", row)
         tqdm.write(f"| eval  | F: {self.frame:>8} | S: {self.step:>7} | E: {self.episode:>5} "
                    f"| R: {summary['episode_reward']:8.2f}" +

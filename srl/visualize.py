@@ -71,7 +71,8 @@ def collect_rollouts(env: gym.Env, agent: DrQV2Agent, episodes: int, step: int, 
 @torch.no_grad()
 def encode(agent: DrQV2Agent, obs: np.ndarray, batch_size: int = 256) -> Tensor:
     """Critic-trunk latents z (N, d) of uint8 observations, unaugmented, in fp32 on the CPU."""
-    chunks = [agent.online(torch.as_tensor(obs[s:s + batch_size], device=agent.device)).float().cpu()
+    # The agent's own encoding (autocast under precision=bf16), so the visuals show the latents it acts on.
+    chunks = [agent._encode(torch.as_tensor(obs[s:s + batch_size], device=agent.device)).cpu()
               for s in range(0, len(obs), batch_size)]
     return torch.cat(chunks)
 
