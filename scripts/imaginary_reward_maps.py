@@ -99,7 +99,7 @@ def load_run(run_dir: Path, refuse: Callable[[Any], str | None], seed: int = 0) 
     from srl.checkpoint import CheckpointError, load_checkpoint
     from srl.config import config_from_yaml
     from srl.envs import make_env
-    from srl.trainer import belief_state_dim, check_compatible, load_agent_state, make_agent
+    from srl.trainer import agent_from_checkpoint
 
     path = run_dir / "checkpoint.pt"
     try:
@@ -112,10 +112,7 @@ def load_run(run_dir: Path, refuse: Callable[[Any], str | None], seed: int = 0) 
         sys.exit(f"{path}: {problem}")
     cfg.device = "cpu"
     env = make_env(cfg.task, cfg.render, seed)
-    check_compatible(payload, env.observation_space.shape, env.action_space.shape[0], path)
-    agent = make_agent(cfg, env.observation_space.shape, env.action_space.shape[0], belief_state_dim(cfg, env))
-    load_agent_state(agent, payload, payload["config"], path)
-    return payload, cfg, env, agent
+    return payload, cfg, env, agent_from_checkpoint(payload, cfg, env, path)
 
 
 def plot(path: Path, real: np.ndarray, mixed: np.ndarray, goals: list[np.ndarray], size: int,

@@ -218,14 +218,11 @@ def evaluate(cfg: DictConfig) -> dict:
             setup_gl(train_cfg.render.backend)
         from srl.envs import make_env
         from srl.evaluate import run_episodes
-        from srl.trainer import belief_state_dim, check_compatible, load_agent_state, make_agent
+        from srl.trainer import agent_from_checkpoint
 
         env = make_env(train_cfg.task, train_cfg.render, cfg.seed)
         torch.manual_seed(cfg.seed)  # the policy's draws (policy=sample) repeat as the env's do
-        obs_shape, action_dim = env.observation_space.shape, env.action_space.shape[0]
-        check_compatible(payload, obs_shape, action_dim, path)
-        agent = make_agent(train_cfg, obs_shape, action_dim, belief_state_dim(train_cfg, env))
-        load_agent_state(agent, payload, payload["config"], path)
+        agent = agent_from_checkpoint(payload, train_cfg, env, path)
         video = path.parent / "videos" / f"eval_{path.stem}.mp4" if cfg.video else None
         if train_cfg.is_meta:
             summary = evaluate_meta(env, agent, train_cfg, cfg, payload["step"], video)

@@ -119,6 +119,15 @@ def load_agent_state(agent: DrQV2Agent, payload: dict, config_yaml: str, path: P
                           f"config it was trained with, or start a new run directory.")
 
 
+def agent_from_checkpoint(payload: dict, cfg: TrainConfig, env: gym.Env, path: Path) -> DrQV2Agent:
+    """The checkpoint's agent for env (eval.py, scripts); one of another shape or architecture is refused."""
+    obs_shape, action_dim = env.observation_space.shape, env.action_space.shape[0]
+    check_compatible(payload, obs_shape, action_dim, path)
+    agent = make_agent(cfg, obs_shape, action_dim, belief_state_dim(cfg, env))
+    load_agent_state(agent, payload, payload["config"], path)
+    return agent
+
+
 class EnvironmentFault(RuntimeError):
     """The environment kept failing after being rebuilt."""
 
