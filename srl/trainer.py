@@ -5,6 +5,7 @@ import random
 import sys
 import time
 from collections import defaultdict
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -132,6 +133,21 @@ class EnvironmentFault(RuntimeError):
     """The environment kept failing after being rebuilt."""
 
 
+@dataclass
+class Episode:
+    """What the train.csv row of the episode being collected sums up."""
+
+    reward: float = 0.0
+    length: int = 0
+    success: bool = False
+    start: float = field(default_factory=time.time)
+
+    def add(self, reward: float, info: dict) -> None:
+        self.reward += float(reward)
+        self.length += 1
+        self.success = self.success or bool(info.get("success", False))
+
+
 class Trainer:
     """Runs one training job in `run_dir`, resuming from its checkpoint when one is there."""
 
@@ -182,6 +198,7 @@ class Trainer:
         self.logger = Logger(run_dir, OmegaConf.to_container(OmegaConf.create(config_yaml)), cfg.wandb,
                              resume_frame=self.frame if checkpoint is not None else -1)
         self.loader: ReplayLoader | None = None
+        self.updates = self.skips_in_a_row = 0  # in this process (log_every_updates counts from its start)
 
     @property
     def frame(self) -> int:
@@ -295,14 +312,12 @@ class Trainer:
         # Evaluations and checkpoints happen at episode ends, so a resumed run starts a fresh episode.
         next_eval = (self.step // eval_every + 1) * eval_every
         next_ckpt = (self.step // ckpt_every + 1) * ckpt_every
-        pending: dict[str, list[float]] = defaultdict(list)
-        consecutive_skips, last_skipped = 0, self.agent.skipped_updates
-        updates = 0
+        pending: dict[str, list[float]] = defaultdict(list)  # update metrics since the last episode's end
         # disable=None: the bar only on a terminal; a redirected stderr (Slurm logs) would fill with its redraws.
         bar = tqdm(total=total_frames, initial=self.frame, unit="frame", dynamic_ncols=True, smoothing=0.05,
                    disable=None)
         obs = self._begin_episode(seed=cfg.seed + self.episode)
-        ep_reward, ep_length, ep_success, ep_start = 0.0, 0, False, time.time()
+        episode = Episode()
         stop = StopSignals()
         try:
             stop.catch()
@@ -313,55 +328,21 @@ class Trainer:
                 action = self.agent.act(obs, self.step, eval_mode=False, context=self.context)
                 if self.step >= seed_steps and self.step % cfg.agent.update_every_steps == 0 \
                         and self.replay.num_episodes > 0:
-                    if self.loader is None:
-                        self.loader = ReplayLoader(self.replay, cfg.agent.batch_size, cfg.seed + self.step,
-                                                   self.agent.device, cfg.replay.prefetch, self._sampler())
-                    log = updates % cfg.log_every_updates == 0
-                    metrics = self.agent.update(next(self.loader), self.step, log=log)
-                    updates += 1
-                    for k, v in metrics.items():
+                    for k, v in self._update().items():
                         pending[k].append(v)
-                    consecutive_skips = consecutive_skips + 1 if self.agent.skipped_updates > last_skipped else 0
-                    last_skipped = self.agent.skipped_updates
-                    if consecutive_skips >= 10:
-                        raise NonFiniteError(f"{consecutive_skips} consecutive updates had a non-finite loss or "
-                                             f"gradient; stopped. The last good checkpoint is "
-                                             f"{self.run_dir / CHECKPOINT}.")
                 try:
                     obs, reward, terminated, truncated, info = self.env.step(action)
                 except Exception as error:  # a simulator fault (e.g. MuJoCo instability) must not end the run
-                    obs = self._recover_env(error)
-                    ep_reward, ep_length, ep_success, ep_start = 0.0, 0, False, time.time()
+                    obs, episode = self._recover_env(error), Episode()
                     continue
                 self.env_faults_in_a_row = 0
                 reward = self._store_transition(action, reward, 0.0 if terminated else 1.0, obs)
                 self.step += 1
                 bar.update(repeat)
-                ep_reward += float(reward)
-                ep_length += 1
-                ep_success = ep_success or bool(info.get("success", False))
+                episode.add(reward, info)
                 if not (terminated or truncated):
                     continue
-                self.replay.end_episode()
-                self.episode += 1
-                fps = ep_length * repeat / max(time.time() - ep_start, 1e-9)
-                row = {"frame": self.frame, "step": self.step, "episode": self.episode, "episode_reward": ep_reward,
-                       "episode_length": ep_length, "buffer_size": len(self.replay), "fps": fps,
-                       "total_time": self._total_time()}
-                if "success" in info:
-                    row["success"] = float(ep_success)
-                if self.family is not None:
-                    row.update(meta_episode=self.meta_episode, rollout=self.rollout, task_id=self.meta_task.id,
-                               imaginary=float(self.imaginary is not None))
-                    self.rollout = (self.rollout + 1) % cfg.meta.rollouts
-                    self.meta_episode += int(self.rollout == 0)
-                self.logger.log("train", row)
-                if pending:
-                    self.logger.log("update", {"frame": self.frame, "step": self.step,
-                                               **{k: float(np.mean(v)) for k, v in pending.items()}})
-                    pending.clear()
-                tqdm.write(f"| train | F: {self.frame:>8} | S: {self.step:>7} | E: {self.episode:>5} "
-                           f"| R: {ep_reward:8.2f} | FPS: {fps:6.1f} | buffer: {len(self.replay)}")
+                self._end_episode(episode, "success" in info, pending)
                 # Meta-RL: evaluations and checkpoints wait for the meta-episode to end.
                 boundary = self.rollout == 0
                 if boundary and self.step >= next_eval and cfg.num_eval_episodes > 0:
@@ -374,7 +355,7 @@ class Trainer:
                     obs = self._begin_episode()
                 except Exception as error:  # a reset can fail like a step: same recovery
                     obs = self._recover_env(error)
-                ep_reward, ep_length, ep_success, ep_start = 0.0, 0, False, time.time()
+                episode = Episode()
             if cfg.num_eval_episodes > 0 and self.step != self.last_eval_step:
                 self.evaluate()
             self.save()
@@ -382,6 +363,44 @@ class Trainer:
             stop.release()
             bar.close()
             self.close()
+
+    def _update(self) -> dict[str, float]:
+        """One agent update on the next replay batch (metrics on every log_every_updates-th); stop on NaN streaks."""
+        cfg = self.cfg
+        if self.loader is None:
+            self.loader = ReplayLoader(self.replay, cfg.agent.batch_size, cfg.seed + self.step, self.agent.device,
+                                       cfg.replay.prefetch, self._sampler())
+        skipped = self.agent.skipped_updates
+        metrics = self.agent.update(next(self.loader), self.step, log=self.updates % cfg.log_every_updates == 0)
+        self.updates += 1
+        self.skips_in_a_row = self.skips_in_a_row + 1 if self.agent.skipped_updates > skipped else 0
+        if self.skips_in_a_row >= 10:
+            raise NonFiniteError(f"{self.skips_in_a_row} consecutive updates had a non-finite loss or gradient; "
+                                 f"stopped. The last good checkpoint is {self.run_dir / CHECKPOINT}.")
+        return metrics
+
+    def _end_episode(self, episode: Episode, has_success: bool, pending: dict[str, list[float]]) -> None:
+        """Store the finished episode, advance the meta-episode, log its train.csv row and the update means."""
+        self.replay.end_episode()
+        self.episode += 1
+        fps = episode.length * self.cfg.task.action_repeat / max(time.time() - episode.start, 1e-9)
+        row = {"frame": self.frame, "step": self.step, "episode": self.episode, "episode_reward": episode.reward,
+               "episode_length": episode.length, "buffer_size": len(self.replay), "fps": fps,
+               "total_time": self._total_time()}
+        if has_success:
+            row["success"] = float(episode.success)
+        if self.family is not None:
+            row.update(meta_episode=self.meta_episode, rollout=self.rollout, task_id=self.meta_task.id,
+                       imaginary=float(self.imaginary is not None))
+            self.rollout = (self.rollout + 1) % self.cfg.meta.rollouts
+            self.meta_episode += int(self.rollout == 0)
+        self.logger.log("train", row)
+        if pending:
+            self.logger.log("update", {"frame": self.frame, "step": self.step,
+                                       **{k: float(np.mean(v)) for k, v in pending.items()}})
+            pending.clear()
+        tqdm.write(f"| train | F: {self.frame:>8} | S: {self.step:>7} | E: {self.episode:>5} "
+                   f"| R: {episode.reward:8.2f} | FPS: {fps:6.1f} | buffer: {len(self.replay)}")
 
     def _recover_env(self, error: Exception) -> np.ndarray:
         """Discard the partial episode, rebuild the env and start a new episode; stop at the MAX_ENV_FAULTS_IN_A_ROW-th
