@@ -1,4 +1,4 @@
-"""Checkpoints hold plain data only (SPEC §7): written atomically, loaded with weights_only=True."""
+"""Checkpoints hold plain data only (SPEC §7): written atomically, loaded with weights_only=True; atomic_write."""
 from __future__ import annotations
 
 import os
@@ -7,6 +7,7 @@ import random
 import re
 import zipfile
 from pathlib import Path
+from typing import BinaryIO, Callable
 
 import numpy as np
 import torch
@@ -18,19 +19,29 @@ class CheckpointError(RuntimeError):
     """A checkpoint that cannot be used: corrupt, truncated, not plain data, or made for another setup."""
 
 
-def save_checkpoint(path: Path, payload: dict) -> None:
-    """Write to a temporary file beside `path`, fsync, then rename: a crash leaves the old file intact."""
+def atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
+    """write(f) into `.<name>.tmp` beside `path`, fsync, then rename: readers and crashes see the old file or the
+    new one, never part of one (every file srl writes goes through here)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         with open(tmp, "wb") as f:
-            torch.save({"format_version": FORMAT_VERSION, **payload}, f)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def save_checkpoint(path: Path, payload: dict) -> None:
+    """The payload, with the format version, written atomically."""
+    atomic_write(path, lambda f: torch.save({"format_version": FORMAT_VERSION, **payload}, f))
 
 
 def load_checkpoint(path: Path) -> dict:

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
@@ -142,7 +141,7 @@ def check_device(name: str) -> None:
 
 def train(cfg: DictConfig, run_dir: Path) -> None:
     from srl.agent import NonFiniteError
-    from srl.checkpoint import CheckpointError
+    from srl.checkpoint import CheckpointError, atomic_write_text
     from srl.envs.registry import needs_gl
     from srl.envs.rendering import RenderBackendError, setup_gl
     from srl.signals import Stopped
@@ -155,9 +154,7 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
         if needs_gl(config.task.suite):
             setup_gl(config.render.backend)
         if not existed:
-            tmp = run_dir / ".config.yaml.tmp"
-            tmp.write_text(text)
-            os.replace(tmp, run_dir / "config.yaml")
+            atomic_write_text(run_dir / "config.yaml", text)
         try:
             trainer = Trainer(config, run_dir, text)
         except ValueError as e:  # settings the envs or networks refuse (e.g. a discrete action space)
@@ -188,7 +185,7 @@ def evaluate(cfg: DictConfig) -> dict:
     """Run episodes from a checkpoint; print a JSON summary and write it to `out` (eval.json beside the checkpoint)."""
     import torch
 
-    from srl.checkpoint import CheckpointError, load_checkpoint
+    from srl.checkpoint import CheckpointError, atomic_write_text, load_checkpoint
     from srl.config import EvalConfig, config_from_yaml
     from srl.envs.registry import needs_gl
     from srl.envs.rendering import RenderBackendError, setup_gl
@@ -244,10 +241,8 @@ def evaluate(cfg: DictConfig) -> dict:
     text = json.dumps(summary, indent=2)
     print(text)
     out = Path(cfg.out) if cfg.out is not None else path.parent / "eval.json"
-    tmp = out.parent / f".{out.name}.tmp"
     try:
-        tmp.write_text(text + "\n")
-        os.replace(tmp, out)
+        atomic_write_text(out, text + "\n")
     except OSError as e:
         fail(f"could not write the summary to {out} ({e}); it is printed above. Pass out=<file> to write it elsewhere.")
     return summary

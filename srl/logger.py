@@ -3,9 +3,10 @@ from __future__ import annotations
 
 import csv
 import hashlib
-import os
+import io
 from pathlib import Path
 
+from srl.checkpoint import atomic_write_text
 from srl.config import WandbConfig
 
 
@@ -23,12 +24,11 @@ class CSVLog:
         """Rewrite the file atomically under `fields`, keeping the rows logged at or before `last_frame`."""
         with open(self.path, newline="") as f:
             rows = [r for r in csv.DictReader(f) if int(float(r["frame"])) <= last_frame]
-        tmp = self.path.with_name(f".{self.path.name}.tmp")
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=fields)
-            writer.writeheader()
-            writer.writerows(rows)
-        os.replace(tmp, self.path)
+        text = io.StringIO(newline="")
+        writer = csv.DictWriter(text, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+        atomic_write_text(self.path, text.getvalue())
         self.fields = fields
 
     def truncate_after(self, frame: int) -> None:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import os
 import queue
 import re
-import tempfile
 import threading
 import warnings
 import zipfile
@@ -28,6 +27,8 @@ from typing import Callable, Iterator
 
 import numpy as np
 import torch
+
+from srl.checkpoint import atomic_write
 
 _EPISODE_FILE = re.compile(r"^(\d{8})_(\d+)\.npz$")
 # Fields that sample() turns into n-step quantities; every other per-transition field is returned as is at t.
@@ -388,17 +389,7 @@ class ReplayBuffer:
 
     # ---------------------------------------------------------------- persistence
     def _save(self, episode: dict[str, np.ndarray], index: int) -> None:
-        # Atomic: a reader sees either no file or a complete one, whatever happens during the write.
-        fd, tmp = tempfile.mkstemp(dir=self.save_dir, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **episode)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.save_dir / _file_name(index, len(episode["reward"])))
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write(self.save_dir / _file_name(index, len(episode["reward"])), lambda f: np.savez(f, **episode))
 
     def _episode_files(self) -> list[tuple[int, int, Path]]:
         """(index, length, path) of every episode file in save_dir, by index."""

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterator, NamedTuple
@@ -11,6 +10,8 @@ import numpy as np
 import torch
 from matplotlib.figure import Figure
 from torch import Tensor
+
+from srl.checkpoint import atomic_write_text
 
 if TYPE_CHECKING:  # annotations only
     import gymnasium as gym
@@ -242,7 +243,5 @@ def visualize(env: gym.Env, agent: DrQV2Agent, out_dir: Path, step: int, discoun
                "saliency_states": picked.tolist(), "pca_explained_variance": ratio.tolist(),
                "return_to_go": {"min": float(rollouts.return_to_go.min()),
                                 "max": float(rollouts.return_to_go.max())}}
-    tmp = out_dir / ".viz.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    os.replace(tmp, out_dir / "viz.json")
+    atomic_write_text(out_dir / "viz.json", json.dumps(summary, indent=2) + "\n")
     return summary
