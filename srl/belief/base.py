@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import torch
 from torch import Tensor, nn
@@ -53,6 +53,10 @@ class Transitions:
     action: Tensor  # (B, L, A)
     reward: Tensor  # (B, L, 1) r_t
     z_next: Tensor  # (B, L, D) sg(latent) of obs_{t+1}
+
+    def map(self, fn: Callable[[Tensor], Tensor]) -> Transitions:
+        """fn applied to every field, e.g. `seq.map(lambda x: x[rows])`."""
+        return Transitions(fn(self.z), fn(self.action), fn(self.reward), fn(self.z_next))
 
 
 def gaussian_kl(mu_q: Tensor, logvar_q: Tensor, mu_p: Tensor, logvar_p: Tensor) -> Tensor:

@@ -76,7 +76,7 @@ class LDMImaginer(Imaginer):
         B, n, L = sources_mask.shape
         if n != self.n_sources:
             raise ValueError(f"sources have shape (B, n, L) = {(B, n, L)}, expected n = {self.n_sources}")
-        flat = Transitions(*(x.flatten(0, 1) for x in (sources.z, sources.action, sources.reward, sources.z_next)))
+        flat = sources.map(lambda x: x.flatten(0, 1))
         beliefs = rsample(*self.head(flat, sources_mask.flatten(0, 1))).unflatten(0, (B, n))  # (B, n, L+1, d)
         alpha = ldm_weights(B, n, self.cfg.beta, sources_mask.device)  # (B, n)
         return torch.einsum("bn,bntd->btd", alpha, beliefs)

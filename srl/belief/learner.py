@@ -114,7 +114,7 @@ class BeliefLearner(nn.Module):
             loss, metrics = self.head.loss(seq, mask, states)
             return loss * 0.0, metrics
         rows = real.nonzero().squeeze(1)
-        sub = Transitions(*(x[rows] for x in (seq.z, seq.action, seq.reward, seq.z_next)))
+        sub = seq.map(lambda x: x[rows])
         picked = states[rows] if isinstance(states, Tensor) else tuple(x[rows] for x in states)
         return self.head.loss(sub, mask[rows], picked)
 
@@ -134,9 +134,9 @@ class BeliefLearner(nn.Module):
                 return None  # the batch holds fewer than n distinct training tasks
             metas = metas[keep]
             src = torch.stack([picks[i] for i in keep])  # (R, n)
-            sources = Transitions(*(x[src] for x in (seq.z, seq.action, seq.reward, seq.z_next)))
+            sources = seq.map(lambda x: x[src])
             sources_mask = mask[src]
-        sub = Transitions(*(x[metas] for x in (seq.z, seq.action, seq.reward, seq.z_next)))
+        sub = seq.map(lambda x: x[metas])
         reward = self.imaginer(sub, mask[metas], sources, sources_mask)  # (R, W, 1)
         relabelled = Transitions(sub.z, sub.action, reward, sub.z_next)
         contexts = self.norm(self.head.policy_input(self.head(relabelled, mask[metas])))
@@ -154,8 +154,7 @@ class BeliefLearner(nn.Module):
             return None
         keys = ("meta_obs", "meta_state", "meta_z", "meta_action", "meta_reward", "meta_mask")
         seq, mask = sequences({k: batch[k][pick] for k in keys if k in batch}, encode)
-        return self.imaginer.task(Transitions(*(x.unsqueeze(0) for x in (seq.z, seq.action, seq.reward,
-                                                                        seq.z_next))), mask.unsqueeze(0))
+        return self.imaginer.task(seq.map(lambda x: x.unsqueeze(0)), mask.unsqueeze(0))
 
 
 def sequences(batch: dict[str, Tensor], encode: Callable[[Tensor], Tensor]) -> tuple[Transitions, Tensor]:
