@@ -7,7 +7,8 @@ from typing import Any, Optional
 from omegaconf import MISSING, DictConfig
 
 
-def _check(ok: bool, key: str, value: Any, want: str) -> None:
+def check_value(ok: bool, key: str, value: Any, want: str) -> None:
+    """Refuse a config value: 'config value key=value is invalid: it must be <want>.' unless ok."""
     if not ok:
         raise ValueError(f"config value {key}={value!r} is invalid: it must be {want}.")
 
@@ -31,19 +32,19 @@ class TaskConfig:
     stddev_duration: int = 500_000  # agent steps of the linear σ decay
 
     def __post_init__(self) -> None:
-        _check("/" in self.name, "task.name", self.name, "of the form suite/task, e.g. dmc/walker_run")
-        _check(self.difficulty in ("easy", "medium", "hard"), "task.difficulty", self.difficulty,
+        check_value("/" in self.name, "task.name", self.name, "of the form suite/task, e.g. dmc/walker_run")
+        check_value(self.difficulty in ("easy", "medium", "hard"), "task.difficulty", self.difficulty,
                "one of easy, medium, hard")
         for key in ("action_repeat", "frame_stack", "episode_frames", "num_train_frames", "stddev_duration"):
-            _check(getattr(self, key) > 0, f"task.{key}", getattr(self, key), "a positive integer")
-        _check(self.image_size >= 15, "task.image_size", self.image_size,
+            check_value(getattr(self, key) > 0, f"task.{key}", getattr(self, key), "a positive integer")
+        check_value(self.image_size >= 15, "task.image_size", self.image_size,
                "at least 15 (the encoder's four 3×3 convolutions need it)")
-        _check(0.0 < self.discount <= 1.0, "task.discount", self.discount, "in (0, 1]")
-        _check(self.reward_mode in ("dense", "sparse", "varibad"), "task.reward_mode", self.reward_mode,
+        check_value(0.0 < self.discount <= 1.0, "task.discount", self.discount, "in (0, 1]")
+        check_value(self.reward_mode in ("dense", "sparse", "varibad"), "task.reward_mode", self.reward_mode,
                "dense or sparse (gridworld: sparse or varibad)")
-        _check(self.reward_mode != "varibad" or self.suite == "gridworld", "task.reward_mode", self.reward_mode,
+        check_value(self.reward_mode != "varibad" or self.suite == "gridworld", "task.reward_mode", self.reward_mode,
                "dense or sparse: varibad is a gridworld reward")
-        _check(self.stddev_init >= self.stddev_final >= 0.0, "task.stddev_final", self.stddev_final,
+        check_value(self.stddev_init >= self.stddev_final >= 0.0, "task.stddev_final", self.stddev_final,
                "in [0, stddev_init]")
 
     @property
@@ -61,7 +62,7 @@ class RenderConfig:
     fast: bool = False  # no shadows or reflections: ~4x cheaper on CPU, changes the observations
 
     def __post_init__(self) -> None:
-        _check(self.backend in ("auto", "egl", "osmesa"), "render.backend", self.backend, "auto, egl or osmesa")
+        check_value(self.backend in ("auto", "egl", "osmesa"), "render.backend", self.backend, "auto, egl or osmesa")
 
 
 @dataclass
@@ -81,13 +82,13 @@ class AgentConfig:
     num_seed_frames: int = 4000
 
     def __post_init__(self) -> None:
-        _check(self.lr > 0, "agent.lr", self.lr, "positive")
+        check_value(self.lr > 0, "agent.lr", self.lr, "positive")
         for key in ("feature_dim", "hidden_dim", "nstep", "batch_size", "update_every_steps"):
-            _check(getattr(self, key) > 0, f"agent.{key}", getattr(self, key), "a positive integer")
+            check_value(getattr(self, key) > 0, f"agent.{key}", getattr(self, key), "a positive integer")
         for key in ("num_expl_steps", "num_seed_frames"):
-            _check(getattr(self, key) >= 0, f"agent.{key}", getattr(self, key), "zero or positive")
-        _check(0.0 < self.critic_target_tau <= 1.0, "agent.critic_target_tau", self.critic_target_tau, "in (0, 1]")
-        _check(self.stddev_clip > 0, "agent.stddev_clip", self.stddev_clip, "positive")
+            check_value(getattr(self, key) >= 0, f"agent.{key}", getattr(self, key), "zero or positive")
+        check_value(0.0 < self.critic_target_tau <= 1.0, "agent.critic_target_tau", self.critic_target_tau, "in (0, 1]")
+        check_value(self.stddev_clip > 0, "agent.stddev_clip", self.stddev_clip, "positive")
 
 
 @dataclass
@@ -113,18 +114,18 @@ class DrMConfig(AgentConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         for key in ("dormant_threshold", "target_dormant_ratio", "expectile"):
-            _check(0.0 < getattr(self, key) < 1.0, f"agent.{key}", getattr(self, key), "in (0, 1)")
+            check_value(0.0 < getattr(self, key) < 1.0, f"agent.{key}", getattr(self, key), "in (0, 1)")
         for key in ("dormant_every", "perturb_every", "awaken_stddev_duration"):
-            _check(getattr(self, key) > 0, f"agent.{key}", getattr(self, key), "a positive integer")
+            check_value(getattr(self, key) > 0, f"agent.{key}", getattr(self, key), "a positive integer")
         for key in ("dormant_temp", "dormant_stddev_max", "lambda_temp"):
-            _check(getattr(self, key) > 0, f"agent.{key}", getattr(self, key), "positive")
-        _check(self.perturb_rate >= 0, "agent.perturb_rate", self.perturb_rate, "zero or positive")
-        _check(0.0 <= self.min_perturb_factor <= self.max_perturb_factor <= 1.0,
+            check_value(getattr(self, key) > 0, f"agent.{key}", getattr(self, key), "positive")
+        check_value(self.perturb_rate >= 0, "agent.perturb_rate", self.perturb_rate, "zero or positive")
+        check_value(0.0 <= self.min_perturb_factor <= self.max_perturb_factor <= 1.0,
                "agent.min_perturb_factor/max_perturb_factor", (self.min_perturb_factor, self.max_perturb_factor),
                "ordered min <= max, both in [0, 1]")
-        _check(self.lambda_mode in ("dormant", "constant"), "agent.lambda_mode", self.lambda_mode,
+        check_value(self.lambda_mode in ("dormant", "constant"), "agent.lambda_mode", self.lambda_mode,
                "dormant or constant")
-        _check(0.0 <= self.target_lambda <= 1.0, "agent.target_lambda", self.target_lambda, "in [0, 1]")
+        check_value(0.0 <= self.target_lambda <= 1.0, "agent.target_lambda", self.target_lambda, "in [0, 1]")
 
 
 @dataclass
@@ -134,8 +135,8 @@ class ReplayConfig:
     save: bool = True  # append completed episodes to <run_dir>/replay
 
     def __post_init__(self) -> None:
-        _check(self.capacity > 0, "replay.capacity", self.capacity, "a positive integer")
-        _check(self.prefetch > 0, "replay.prefetch", self.prefetch, "a positive integer")
+        check_value(self.capacity > 0, "replay.capacity", self.capacity, "a positive integer")
+        check_value(self.prefetch > 0, "replay.prefetch", self.prefetch, "a positive integer")
 
 
 @dataclass
@@ -150,11 +151,11 @@ class DynamicsConfig:
     batch_fraction: float = 0.25  # share of the batch whose next observation is encoded to train it
 
     def __post_init__(self) -> None:
-        _check(self.hidden_dim > 0 and self.ensemble > 0, "dynamics.hidden_dim/ensemble",
+        check_value(self.hidden_dim > 0 and self.ensemble > 0, "dynamics.hidden_dim/ensemble",
                (self.hidden_dim, self.ensemble), "positive integers")
-        _check(0 < self.sigma_min < self.sigma_max, "dynamics.sigma_min", self.sigma_min, "in (0, sigma_max)")
-        _check(self.lr > 0, "dynamics.lr", self.lr, "positive")
-        _check(0 < self.batch_fraction <= 1, "dynamics.batch_fraction", self.batch_fraction, "in (0, 1]")
+        check_value(0 < self.sigma_min < self.sigma_max, "dynamics.sigma_min", self.sigma_min, "in (0, sigma_max)")
+        check_value(self.lr > 0, "dynamics.lr", self.lr, "positive")
+        check_value(0 < self.batch_fraction <= 1, "dynamics.batch_fraction", self.batch_fraction, "in (0, 1]")
 
 
 @dataclass
@@ -173,9 +174,9 @@ class MetaConfig:
 
     def __post_init__(self) -> None:
         for key in ("rollouts", "window", "burn_in", "eval_tasks"):
-            _check(getattr(self, key) >= 0, f"meta.{key}", getattr(self, key), "zero or positive")
-        _check(self.batch > 0, "meta.batch", self.batch, "a positive integer")
-        _check(self.window == 0 or self.burn_in < self.window, "meta.burn_in", self.burn_in,
+            check_value(getattr(self, key) >= 0, f"meta.{key}", getattr(self, key), "zero or positive")
+        check_value(self.batch > 0, "meta.batch", self.batch, "a positive integer")
+        check_value(self.window == 0 or self.burn_in < self.window, "meta.burn_in", self.burn_in,
                f"smaller than meta.window ({self.window})")
 
 
@@ -187,7 +188,7 @@ class WandbConfig:
     group: Optional[str] = None
 
     def __post_init__(self) -> None:
-        _check(self.mode in ("disabled", "offline", "online"), "wandb.mode", self.mode,
+        check_value(self.mode in ("disabled", "offline", "online"), "wandb.mode", self.mode,
                "disabled, offline or online")
 
 
@@ -217,32 +218,32 @@ class TrainConfig:
     wandb: WandbConfig = field(default_factory=WandbConfig)
 
     def __post_init__(self) -> None:
-        _check(self.device == "auto" or self.device.split(":")[0] in ("cpu", "cuda"), "device", self.device,
+        check_value(self.device == "auto" or self.device.split(":")[0] in ("cpu", "cuda"), "device", self.device,
                "auto, cpu or cuda[:N]")
-        _check(self.precision in ("fp32", "bf16"), "precision", self.precision, "fp32 or bf16")
-        _check(self.eval_policy in ("mean", "sample"), "eval_policy", self.eval_policy, "mean or sample")
+        check_value(self.precision in ("fp32", "bf16"), "precision", self.precision, "fp32 or bf16")
+        check_value(self.eval_policy in ("mean", "sample"), "eval_policy", self.eval_policy, "mean or sample")
         # DrM's dormant-ratio forward hooks come and go every few updates: each would recompile the networks.
-        _check(not self.compile or getattr(self.agent, "name", "") != "drm", "compile", self.compile,
+        check_value(not self.compile or getattr(self.agent, "name", "") != "drm", "compile", self.compile,
                "false with agent=drm (its dormant-ratio hooks would recompile the networks)")
         for key in ("eval_every_frames", "checkpoint_every_frames", "log_every_updates"):
-            _check(getattr(self, key) > 0, key, getattr(self, key), "a positive integer")
-        _check(self.num_eval_episodes >= 0, "num_eval_episodes", self.num_eval_episodes, "zero or positive")
-        _check(self.num_train_frames is None or self.num_train_frames > 0, "num_train_frames",
+            check_value(getattr(self, key) > 0, key, getattr(self, key), "a positive integer")
+        check_value(self.num_eval_episodes >= 0, "num_eval_episodes", self.num_eval_episodes, "zero or positive")
+        check_value(self.num_train_frames is None or self.num_train_frames > 0, "num_train_frames",
                self.num_train_frames, "a positive integer")
         batch = getattr(self.agent, "batch_size", 0)
-        _check(self.replay.capacity >= batch, "replay.capacity", self.replay.capacity,
+        check_value(self.replay.capacity >= batch, "replay.capacity", self.replay.capacity,
                f"at least agent.batch_size ({batch})")
         nstep = getattr(self.agent, "nstep", 1)
-        _check(self.meta.window == 0 or self.meta.window >= self.meta.burn_in + nstep, "meta.window",
+        check_value(self.meta.window == 0 or self.meta.window >= self.meta.burn_in + nstep, "meta.window",
                self.meta.window, f"0 or at least meta.burn_in + agent.nstep ({self.meta.burn_in + nstep})")
         meta_steps = self.meta.rollouts * self.task.episode_steps
-        _check(self.replay.capacity >= meta_steps, "replay.capacity", self.replay.capacity,
+        check_value(self.replay.capacity >= meta_steps, "replay.capacity", self.replay.capacity,
                f"at least one meta-episode (meta.rollouts × the task's {self.task.episode_steps} steps = {meta_steps})")
-        _check(not self.meta.oracle or self.meta.rollouts > 0, "meta.oracle", self.meta.oracle,
+        check_value(not self.meta.oracle or self.meta.rollouts > 0, "meta.oracle", self.meta.oracle,
                "false unless meta-episodes are on (meta.rollouts=N)")
         for group in ("belief", "imagine"):
             name = getattr(getattr(self, group), "name", "none")
-            _check(name == "none" or self.meta.rollouts > 0, group, name,
+            check_value(name == "none" or self.meta.rollouts > 0, group, name,
                    "none unless meta-episodes are on: add meta.rollouts=N (e.g. 4) with a task family such as "
                    "task=gridworld/7")
 
@@ -348,15 +349,15 @@ class EvalConfig:
     viz_saliency: int = 6  # states (evenly spaced over the rollouts) with a saliency map
 
     def __post_init__(self) -> None:
-        _check(self.device == "auto" or self.device.split(":")[0] in ("cpu", "cuda"), "device", self.device,
+        check_value(self.device == "auto" or self.device.split(":")[0] in ("cpu", "cuda"), "device", self.device,
                "auto, cpu or cuda[:N]")
-        _check(self.episodes > 0, "episodes", self.episodes, "a positive integer")
-        _check(self.meta_tasks >= 0, "meta_tasks", self.meta_tasks, "zero or positive")
-        _check(self.meta_repeats > 0, "meta_repeats", self.meta_repeats, "a positive integer")
-        _check(self.policy in ("mean", "sample"), "policy", self.policy, "mean or sample")
+        check_value(self.episodes > 0, "episodes", self.episodes, "a positive integer")
+        check_value(self.meta_tasks >= 0, "meta_tasks", self.meta_tasks, "zero or positive")
+        check_value(self.meta_repeats > 0, "meta_repeats", self.meta_repeats, "a positive integer")
+        check_value(self.policy in ("mean", "sample"), "policy", self.policy, "mean or sample")
         for key in ("viz_episodes", "viz_pairs", "viz_saliency"):
-            _check(getattr(self, key) > 0, key, getattr(self, key), "a positive integer")
-        _check(self.viz_min_gap is None or self.viz_min_gap > 0, "viz_min_gap", self.viz_min_gap,
+            check_value(getattr(self, key) > 0, key, getattr(self, key), "a positive integer")
+        check_value(self.viz_min_gap is None or self.viz_min_gap > 0, "viz_min_gap", self.viz_min_gap,
                "a positive integer or null")
 
 

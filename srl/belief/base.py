@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from srl.belief.decoder import RewardDecoder
-from srl.config import _check
+from srl.config import check_value
 
 Belief = tuple[Tensor, Tensor]  # (mu, logvar), each (..., d)
 
@@ -38,11 +38,11 @@ class BeliefConfig:
 
     def __post_init__(self) -> None:
         for key in ("dim", "hidden_dim", "embed_dim", "decoder_hidden", "n_prefixes"):
-            _check(getattr(self, key) > 0, f"belief.{key}", getattr(self, key), "a positive integer")
-        _check(self.p_drop is None or 0.0 <= self.p_drop < 1.0, "belief.p_drop", self.p_drop, "null or in [0, 1)")
-        _check(self.kl_weight >= 0, "belief.kl_weight", self.kl_weight, "zero or positive")
-        _check(self.lr > 0, "belief.lr", self.lr, "positive")
-        _check(self.input in ("latent", "state"), "belief.input", self.input, "latent or state")
+            check_value(getattr(self, key) > 0, f"belief.{key}", getattr(self, key), "a positive integer")
+        check_value(self.p_drop is None or 0.0 <= self.p_drop < 1.0, "belief.p_drop", self.p_drop, "null or in [0, 1)")
+        check_value(self.kl_weight >= 0, "belief.kl_weight", self.kl_weight, "zero or positive")
+        check_value(self.lr > 0, "belief.lr", self.lr, "positive")
+        check_value(self.input in ("latent", "state"), "belief.input", self.input, "latent or state")
 
 
 @dataclass

@@ -18,7 +18,7 @@ from torch import Tensor, nn
 
 from srl.belief.base import Belief, BeliefConfig, Transitions, at_prefix, gaussian_kl, rsample
 from srl.belief.gru import RecurrentBelief
-from srl.config import _check
+from srl.config import check_value
 
 
 @dataclass
@@ -32,11 +32,11 @@ class GMMConfig(BeliefConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _check(self.n_subtasks > 1, "belief.n_subtasks", self.n_subtasks, "an integer > 1")
-        _check(self.gumbel_tau > 0, "belief.gumbel_tau", self.gumbel_tau, "positive")
-        _check(self.cat_coef >= 0 and self.occ_coef >= 0, "belief.cat_coef/occ_coef",
+        check_value(self.n_subtasks > 1, "belief.n_subtasks", self.n_subtasks, "an integer > 1")
+        check_value(self.gumbel_tau > 0, "belief.gumbel_tau", self.gumbel_tau, "positive")
+        check_value(self.cat_coef >= 0 and self.occ_coef >= 0, "belief.cat_coef/occ_coef",
                (self.cat_coef, self.occ_coef), "zero or positive")
-        _check(0 < self.y_mean_momentum <= 1, "belief.y_mean_momentum", self.y_mean_momentum, "in (0, 1]")
+        check_value(0 < self.y_mean_momentum <= 1, "belief.y_mean_momentum", self.y_mean_momentum, "in (0, 1]")
 
 
 def occupancy_coefficients(k: int) -> Tensor:

@@ -14,7 +14,7 @@ from torch import Tensor
 
 from srl.belief.base import BeliefHead, Transitions
 from srl.belief.decoder import RewardDecoder
-from srl.config import _check
+from srl.config import check_value
 
 
 IMAGINARY_TASK = -1  # the task id of meta-episodes collected in an imaginary task (replay, batches)
@@ -29,8 +29,8 @@ class ImagineConfig:
     collect: float = 0.0  # share of collection meta-episodes acting in an imaginary task (their rewards r̂)
 
     def __post_init__(self) -> None:
-        _check(0.0 <= self.fraction <= 1.0, "imagine.fraction", self.fraction, "in [0, 1]")
-        _check(0.0 <= self.collect < 1.0, "imagine.collect", self.collect, "in [0, 1)")
+        check_value(0.0 <= self.fraction <= 1.0, "imagine.fraction", self.fraction, "in [0, 1]")
+        check_value(0.0 <= self.collect < 1.0, "imagine.collect", self.collect, "in [0, 1)")
         if self.name != "none" and self.fraction == 0 and self.collect == 0:
             raise ValueError(f"imagine={self.name} with imagine.fraction=0 and imagine.collect=0 makes no imaginary "
                              "data: set one of them above 0, or use imagine=none.")

@@ -15,7 +15,7 @@ from torch import Tensor
 from srl.belief.base import BeliefHead, Transitions, rsample
 from srl.belief.decoder import RewardDecoder
 from srl.belief.imagine import ImaginaryTask, ImagineConfig, Imaginer, imaginary_rewards
-from srl.config import _check
+from srl.config import check_value
 
 
 @dataclass
@@ -26,8 +26,8 @@ class LDMConfig(ImagineConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _check(self.n_mix > 1, "imagine.n_mix", self.n_mix, "an integer > 1")
-        _check(self.beta >= 1.0, "imagine.beta", self.beta, "at least 1")
+        check_value(self.n_mix > 1, "imagine.n_mix", self.n_mix, "an integer > 1")
+        check_value(self.beta >= 1.0, "imagine.beta", self.beta, "at least 1")
 
 
 def ldm_weights(batch: int, n: int, beta: float, device: torch.device | str = "cpu") -> Tensor:

@@ -9,7 +9,7 @@ from typing import Callable
 import torch
 from torch import Tensor, nn
 
-from srl.config import _check
+from srl.config import check_value
 from srl.dynamics import LatentDynamics
 
 
@@ -21,7 +21,7 @@ class AuxConfig:
     coef: float = 1.0
 
     def __post_init__(self) -> None:
-        _check(self.coef >= 0, "aux.coef", self.coef, "zero or positive")
+        check_value(self.coef >= 0, "aux.coef", self.coef, "zero or positive")
 
 
 @dataclass

@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.func import functional_call
 
-from srl.config import _check
+from srl.config import check_value
 from srl.losses.base import AuxConfig, AuxContext, AuxLoss, scalars
 from srl.losses.distances import gaussian_w2
 
@@ -38,9 +38,9 @@ class DBCConfig(AuxConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _check(self.distance in ("per_dim", "norm"), "aux.distance", self.distance, "per_dim or norm")
-        _check(self.reward_coef >= 0, "aux.reward_coef", self.reward_coef, "zero or positive")
-        _check(self.decoder_hidden > 0, "aux.decoder_hidden", self.decoder_hidden, "a positive integer")
+        check_value(self.distance in ("per_dim", "norm"), "aux.distance", self.distance, "per_dim or norm")
+        check_value(self.reward_coef >= 0, "aux.reward_coef", self.reward_coef, "zero or positive")
+        check_value(self.decoder_hidden > 0, "aux.decoder_hidden", self.decoder_hidden, "a positive integer")
 
 
 class DBCLoss(AuxLoss):

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from srl.config import _check
+from srl.config import check_value
 from srl.losses.base import AuxConfig, AuxContext, AuxLoss, scalars
 
 
@@ -23,7 +23,7 @@ class MICoConfig(AuxConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _check(self.beta >= 0, "aux.beta", self.beta, "zero or positive")
+        check_value(self.beta >= 0, "aux.beta", self.beta, "zero or positive")
 
 
 def mico_distance(x: Tensor, y: Tensor, beta: float) -> Tensor:

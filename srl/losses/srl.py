@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from srl.config import _check
+from srl.config import check_value
 from srl.losses.base import AuxConfig, AuxContext, AuxLoss, EmaTarget, scalars
 from srl.losses.distances import gaussian_w2
 
@@ -43,13 +43,13 @@ class SRLConfig(AuxConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _check(self.horizon >= 0, "aux.horizon", self.horizon, "zero or positive")
-        _check(self.mu_c > 0, "aux.mu_c", self.mu_c, "positive")
-        _check(0 < self.c1 <= self.mu_c / 2, "aux.c1", self.c1, f"in (0, mu_c/2] = (0, {self.mu_c / 2}]")
-        _check(self.fvar_hidden > 0, "aux.fvar_hidden", self.fvar_hidden, "a positive integer")
-        _check(self.target in ("detach", "ema"), "aux.target", self.target, "detach or ema")
-        _check(0 < self.ema_tau <= 1, "aux.ema_tau", self.ema_tau, "in (0, 1]")
-        _check(self.rollout in ("model", "data"), "aux.rollout", self.rollout, "model or data")
+        check_value(self.horizon >= 0, "aux.horizon", self.horizon, "zero or positive")
+        check_value(self.mu_c > 0, "aux.mu_c", self.mu_c, "positive")
+        check_value(0 < self.c1 <= self.mu_c / 2, "aux.c1", self.c1, f"in (0, mu_c/2] = (0, {self.mu_c / 2}]")
+        check_value(self.fvar_hidden > 0, "aux.fvar_hidden", self.fvar_hidden, "a positive integer")
+        check_value(self.target in ("detach", "ema"), "aux.target", self.target, "detach or ema")
+        check_value(0 < self.ema_tau <= 1, "aux.ema_tau", self.ema_tau, "in (0, 1]")
+        check_value(self.rollout in ("model", "data"), "aux.rollout", self.rollout, "model or data")
 
 
 class SRLLoss(AuxLoss):
