@@ -97,16 +97,23 @@ def test_rerun_of_complete_run_changes_nothing(trained_run):
     assert (trained_run / "train.csv").read_text() == before
 
 
-def test_sigkill_then_resume_continues_counters_and_replay(tmp_path):
-    run_dir = tmp_path / "r"
-    args = [*TINY, "aux=none", "num_train_frames=500", "eval_every_frames=1000", "num_eval_episodes=1",
-            "checkpoint_every_frames=120", f"hydra.run.dir={run_dir}"]
+def train_until(run_dir: Path, ready, frames: int, checkpoint_every: int, eval_every: int) -> subprocess.Popen:
+    """A train.py run in the background, returned once ready() holds (within 4 minutes), still running."""
+    args = [*TINY, "aux=none", f"num_train_frames={frames}", f"eval_every_frames={eval_every}", "num_eval_episodes=1",
+            f"checkpoint_every_frames={checkpoint_every}", f"hydra.run.dir={run_dir}"]
     proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *args], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 240
-    while not (run_dir / "checkpoint.prev.pt").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
+    while not ready() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.1)
     assert proc.poll() is None, proc.stderr.read()[-3000:]
+    return proc
+
+
+def test_sigkill_then_resume_continues_counters_and_replay(tmp_path):
+    run_dir = tmp_path / "r"
+    proc = train_until(run_dir, (run_dir / "checkpoint.prev.pt").exists, frames=500, checkpoint_every=120,
+                       eval_every=1000)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     killed_rows = rows(run_dir / "train.csv")
@@ -125,22 +132,16 @@ def test_sigkill_then_resume_continues_counters_and_replay(tmp_path):
 
 
 def test_sigterm_saves_a_checkpoint_at_the_current_step_then_resume_finishes(tmp_path):
-    run_dir = tmp_path / "r"
-    args = [*TINY, "aux=none", "num_train_frames=600", "eval_every_frames=100000", "num_eval_episodes=1",
-            "checkpoint_every_frames=100000", f"hydra.run.dir={run_dir}"]
-    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *args], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 240
-    log = run_dir / "train.csv"
-    while not (log.exists() and len(rows(log)) >= 4) and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.1)
+    run_dir, log = tmp_path / "r", tmp_path / "r" / "train.csv"
+    proc = train_until(run_dir, lambda: log.exists() and len(rows(log)) >= 4, frames=600,
+                       checkpoint_every=100000, eval_every=100000)  # no periodic checkpoint before the signal
     proc.send_signal(signal.SIGTERM)
     err = proc.communicate(timeout=120)[1]
     assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
     assert "stopped by SIGTERM" in err and f"continue with resume={run_dir}" in err, err[-3000:]
     import torch
 
-    saved = torch.load(run_dir / "checkpoint.pt", weights_only=True)  # no periodic checkpoint came before it
+    saved = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     logged = rows(run_dir / "train.csv")
     assert 0 < int(logged[-1]["frame"]) <= saved["frame"] < 600 and saved["episode"] == len(logged)
     assert len(list((run_dir / "replay").glob("*.npz"))) == len(logged)
