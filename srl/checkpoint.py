@@ -1,4 +1,5 @@
-"""Checkpoints hold plain data only (SPEC §7): written atomically, loaded with weights_only=True; atomic_write."""
+"""Checkpoints hold plain data only (SPEC §7), loaded with weights_only=True; atomic_write writes every file
+that must never be seen half-written (checkpoints, replay episodes, config.yaml, CSV rewrites, summaries)."""
 from __future__ import annotations
 
 import os
@@ -21,7 +22,7 @@ class CheckpointError(RuntimeError):
 
 def atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
     """write(f) into `.<name>.tmp` beside `path`, fsync, then rename: readers and crashes see the old file or the
-    new one, never part of one (every file srl writes goes through here)."""
+    new one, never part of one."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
     try:
