@@ -17,15 +17,17 @@ REPS = 200
 
 
 def write_run(root: Path, task: str, method: str, seed: int, rewards, frames=None, planned: int | None = None,
-              success=None, eval_every: int = 10_000, csv: bool = True, extra: str = "") -> Path:
+              success=None, eval_every: int = 10_000, csv: bool = True, extra: str = "", name: str | None = None,
+              episode_frames: int | None = None) -> Path:
     """A run directory as the trainer writes it: config.yaml and eval.csv (one row per evaluation)."""
     frames = list(frames if frames is not None else range(0, eval_every * len(rewards), eval_every))
-    run = root / f"{task.replace('/', '-')}_{method}_s{seed}"
+    run = root / (name or f"{task.replace('/', '-')}_{method}_s{seed}")
     run.mkdir(parents=True)
     planned = planned if planned is not None else frames[-1] if frames else eval_every
+    length = f"  episode_frames: {episode_frames}\n" if episode_frames is not None else ""
     (run / "config.yaml").write_text(
         f"seed: {seed}\nnum_train_frames: null\neval_every_frames: {eval_every}\n"
-        f"task:\n  name: {task}\n  num_train_frames: {planned}\n"
+        f"task:\n  name: {task}\n  num_train_frames: {planned}\n{length}"
         f"agent:\n  name: drqv2\naux:\n  name: {method}\n{extra}")
     if csv:
         header = "frame,step,episode,episode_reward,episode_length,fps,total_time"
@@ -179,6 +181,57 @@ def test_minmax_and_success_normalisation(tmp_path):
         scores_of([dmc], metric="success", normalize="success")
 
 
+def test_dmc_bounds_follow_the_episode_length(tmp_path):
+    write_run(tmp_path, "dmc/cheetah_run", "srl", 0, [0, 500], episode_frames=500)  # the best return of 500 frames
+    _, _, final = scores_of([tmp_path])
+    np.testing.assert_allclose(final["dmc/cheetah_run"]["srl"], [1.0])
+    write_run(tmp_path, "dmc/cheetah_run", "srl", 1, [0, 500], episode_frames=1000)
+    with pytest.raises(CompareError, match=r"episode_frames are \[500, 1000\]"):
+        scores_of([tmp_path])
+
+
+def test_a_duplicate_seed_counts_once(tmp_path):
+    task = "dmc/walker_run"
+    write_run(tmp_path, task, "srl", 1, [0, 100, 200], name="a")
+    again = write_run(tmp_path, task, "srl", 1, [0, 900], name="b")  # the same seed, a shorter run
+    write_run(tmp_path, task, "srl", 2, [0, 100, 300])
+    runs, grids, final = scores_of([tmp_path])
+    assert {r.path.name: r.status for r in runs}["b"] == "duplicate" and grids[task][-1] == 20_000
+    np.testing.assert_allclose(sorted(final[task]["srl"]), [0.2, 0.3])
+    md = compare([tmp_path], tmp_path / "out", reps=REPS)
+    assert f"| {again.name} | srl | {task} | 1 | 10000 | 10000 | duplicate | **excluded**: seed 1 again (kept: a) |" \
+        in md
+    assert "**duplicate seeds [1]**" in md
+
+
+def test_pairs_average_over_the_tasks_they_share_and_the_report_says_what_all_leaves_out(tmp_path):
+    for seed in range(3):
+        write_run(tmp_path, "dmc/cheetah_run", "a", seed, [0, 900])
+        write_run(tmp_path, "dmc/cheetah_run", "b", seed, [0, 100])
+        write_run(tmp_path, "dmc/walker_run", "a", seed, [0, 100 + seed])
+        write_run(tmp_path, "dmc/walker_run", "b", seed, [0, 101 + seed])
+        write_run(tmp_path, "dmc/walker_run", "c", seed, [0, 500], extra="eval_policy: sample\n")
+    _, _, final = scores_of([tmp_path])
+    poi = stats_poi(final)
+    # cheetah: a always wins (1); walker: of the 9 pairs a wins 1 (102 > 101) and ties 2, so 2/9. c's single task
+    # must not shrink a vs b's average to walker alone.
+    assert poi.query("task == 'all' and x == 'a' and y == 'b'").value.item() == pytest.approx((1 + 2 / 9) / 2)
+    md = compare([tmp_path], tmp_path / "out", reps=REPS)
+    assert "**dmc/cheetah_run is left out of `all`**: c has no runs on it." in md
+    assert "**Fewer than 5 runs**" in md
+    assert "- **dmc/walker_run**: eval_policy (a: None | b: None | c: sample)" in md
+
+
+def test_raw_returns_of_several_tasks_get_no_across_task_rows(tmp_path):
+    for seed in range(2):
+        write_run(tmp_path, "metaworld/door-open", "a", seed, [0, 800 + seed])
+        write_run(tmp_path, "dmc/walker_run", "a", seed, [0, 100 + seed])
+    md = compare([tmp_path], tmp_path / "out", normalize="raw", reps=REPS)
+    assert "| all |" not in md and "different scales" in md and not (tmp_path / "out" / "profiles.png").exists()
+    with pytest.raises(CompareError, match="--bounds sets min-max bounds"):
+        compare([tmp_path], tmp_path / "out", normalize="raw", bounds={"dmc/walker_run": (0, 1000)}, reps=REPS)
+
+
 def test_cli_writes_the_report(tmp_path):
     sweep = tmp_path / "sweep"
     rng = np.random.default_rng(1)
@@ -205,6 +258,12 @@ def test_cli_reports_missing_runs(tmp_path):
                           text=True, timeout=120)
     assert proc.returncode != 0
     assert "no runs found" in proc.stderr and "config.yaml" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def stats_poi(final):
+    from srl.compare.stats import probability_of_improvement
+
+    return probability_of_improvement(final, reps=REPS)
 
 
 def test_probability_of_improvement_counts_rounding_noise_as_a_tie():

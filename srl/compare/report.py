@@ -13,8 +13,8 @@ import pandas as pd
 import seaborn as sns
 from rliable import plot_utils
 
-from srl.compare.runs import (COLUMNS, CompareError, Run, eval_grid, final_scores, load_runs, score_curves,
-                              seed_report, setting_conflicts, task_bounds)
+from srl.compare.runs import (COLUMNS, FEW_RUNS, CompareError, Run, eval_grid, final_scores, load_runs,
+                              method_differences, score_curves, seed_report, setting_conflicts, task_bounds)
 from srl.compare.stats import (AGGREGATES, ALL_TASKS, aggregate, common_tasks, mean_curves, method_order,
                                performance_profiles, probability_of_improvement, tau_range)
 
@@ -29,8 +29,13 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
 
 
 def _runs_section(runs: Sequence[Run], base: str) -> str:
-    rows = [(os.path.relpath(r.path, base), r.method, r.task, r.seed, r.last_frame if r.included else "-",
-             r.planned_frames, r.status, "" if r.included else "**excluded**: no eval rows")
+    def note(run: Run) -> str:
+        if run.duplicate_of is not None:
+            return f"**excluded**: seed {run.seed} again (kept: {os.path.relpath(run.duplicate_of, base)})"
+        return "" if run.included else "**excluded**: no eval rows"
+
+    rows = [(os.path.relpath(r.path, base), r.method, r.task, r.seed, r.last_frame if r.last_frame is not None
+             else "-", r.planned_frames, r.status, note(r))
             for r in sorted(runs, key=lambda r: (r.task, r.method, r.seed, str(r.path)))]
     return "\n".join(["## Runs", "", f"Run directories are relative to `{base}`. A run is complete when its last eval "
                       "is at or past its planned frames.", "",
@@ -39,7 +44,7 @@ def _runs_section(runs: Sequence[Run], base: str) -> str:
 
 
 def _frames_section(runs: Sequence[Run], base: str, grids: dict[str, np.ndarray],
-                    bounds: Optional[dict[str, tuple[float, float]]]) -> str:
+                    bounds: Optional[dict[str, tuple[float, float]]], group_by: Sequence[str]) -> str:
     frame_rows = []
     for task, grid in grids.items():
         # Name the incomplete runs that hold the frame back, so one can rerun them or leave them out.
@@ -60,28 +65,56 @@ def _frames_section(runs: Sequence[Run], base: str, grids: dict[str, np.ndarray]
                                                                       len(differ) > 4 else "") + "**"]
                      if differ else [])
             seed_rows.append((task, method, len(seeds), ", ".join(map(str, seeds)) or "-", "; ".join(flags)))
+    confounds = [f"- **{task}**: {'; '.join(diffs)}" for task, diffs in method_differences(runs, group_by).items()
+                 if diffs]
+    if confounds:
+        confounds = ["", f"**Settings that differ between methods** (beyond {', '.join(group_by)}, the groups that "
+                     "define them): the comparison confounds these with the methods.", "", *confounds]
     return "\n".join([
         "## Comparison frame and seeds", "",
-        "Per task, runs are compared at the largest eval point that every included run of the task reached.", "",
+        "Per task, runs are compared at the largest eval point (a multiple of eval_every_frames; the eval itself "
+        "comes at the first episode end past it) that every included run of the task reached.", "",
         _table(["task", "comparison frame", "min-max bounds [lo, hi]", "held back by (incomplete)"], frame_rows), "",
-        _table(["task", "method", "runs", "seeds", "flag"], seed_rows)])
+        _table(["task", "method", "runs", "seeds", "flag"], seed_rows), *confounds])
 
 
 def _fmt(value: float, lo: float, hi: float, digits: int) -> str:
     return f"{value:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
-def _aggregate_section(table: pd.DataFrame, names: Sequence[str], digits: int, shared: Sequence[str]) -> str:
+def _aggregate_section(table: pd.DataFrame, names: Sequence[str], digits: int, shared: Sequence[str],
+                       final: dict[str, dict[str, np.ndarray]], across_tasks: bool) -> str:
     rows = []
     for (task, method), group in table.groupby(["task", "method"], sort=False):
         by_metric = group.set_index("metric")
         cells = [_fmt(*by_metric.loc[n, ["value", "lo", "hi"]], digits) for n in names]
         rows.append((task, method, int(by_metric.loc["n_runs", "value"]), *cells))
     rows.sort(key=lambda r: (r[0] == ALL_TASKS, r[0], r[1]))  # the across-task rows come last
-    return "\n".join(["## Aggregate scores", "",
-                      f"`{ALL_TASKS}` aggregates over the tasks every method has ({', '.join(shared) or 'none'}); "
-                      f"the performance profile (profiles.png) uses the same tasks.", "",
-                      _table(["task", "method", "runs", *(HEADERS[n] for n in names)], rows)])
+    if across_tasks:
+        scope = (f"`{ALL_TASKS}` aggregates over the tasks every method has ({', '.join(shared) or 'none'}); the "
+                 f"performance profile (profiles.png) uses the same tasks. Median: across runs per task, of the task "
+                 f"means in `{ALL_TASKS}`.")
+    else:
+        scope = "No across-task rows or profile: raw returns of different tasks lie on different scales."
+    notes = []
+    methods = method_order(final)
+    for task in sorted(set(final) - set(shared) if across_tasks and len(final) > 1 else ()):
+        lacking = [m for m in methods if m not in final[task]]
+        notes.append(f"- **{task} is left out of `{ALL_TASKS}`**: {', '.join(lacking)} has no runs on it.")
+    few = [f"{task}/{m} ({len(s)})" for task, by_method in final.items() for m, s in by_method.items()
+           if len(s) < FEW_RUNS]
+    if few:
+        notes.append(f"- **Fewer than {FEW_RUNS} runs**: {', '.join(few)}. Bootstrap CIs from so few runs are too "
+                     "narrow (a 95% percentile interval covers the mean about 72% of the time at 3 runs, 85% at 5), "
+                     "and below 4 runs the IQM is the mean.")
+    if across_tasks:
+        uneven = [m for m in methods if len({len(final[t][m]) for t in shared}) > 1]
+        if uneven:
+            notes.append(f"- **Uneven runs per task** ({', '.join(uneven)}): `{ALL_TASKS}`'s IQM, optimality gap and "
+                         "profile pool runs, so tasks with more runs weigh more there.")
+    return "\n".join(["## Aggregate scores", "", scope, "", _table(["task", "method", "runs",
+                                                                    *(HEADERS[n] for n in names)], rows),
+                      *([""] + notes if notes else [])])
 
 
 def _improvement_section(poi: pd.DataFrame, methods: Sequence[str]) -> str:
@@ -89,7 +122,7 @@ def _improvement_section(poi: pd.DataFrame, methods: Sequence[str]) -> str:
         return "## Probability of improvement\n\nNeeds two methods with runs on a common task."
     text = ["## Probability of improvement", "",
             "P(X > Y): the chance that a run of X (row) scores above a run of Y (column) on a task, averaged over "
-            "tasks; ties count 1/2.", ""]
+            f"the tasks the two share (`{ALL_TASKS}`); ties count 1/2.", ""]
     for task in [ALL_TASKS] + sorted(set(poi["task"]) - {ALL_TASKS}):
         cells = poi[poi["task"] == task].set_index(["x", "y"])
         if cells.empty:
@@ -159,10 +192,11 @@ def compare(paths: Sequence[Path | str], out: Optional[Path | str] = None, metri
     # The optimality gap (distance below a score of 1) only means something on a [0, 1] scale.
     unit = normalize != "raw" or metric == "success"
     names = AGGREGATES if unit else tuple(n for n in AGGREGATES if n != "optimality_gap")
-    table = aggregate(final, reps, seed)
+    across_tasks = unit or len(final) == 1
+    table = aggregate(final, reps, seed, across_tasks)
     table = table[table["metric"].isin(("n_runs", *names))]
     poi = probability_of_improvement(final, reps, seed)
-    methods, shared = method_order(final), common_tasks(final)
+    methods, shared = method_order(final), common_tasks(final) if across_tasks else []
 
     score_name = {("return", "raw"): "return", ("return", "minmax"): "min-max normalised return"}.get(
         (metric, normalize), "success rate")
@@ -173,8 +207,8 @@ def compare(paths: Sequence[Path | str], out: Optional[Path | str] = None, metri
         f"Score per run: `{COLUMNS[metric]}` (mean over the eval episodes) at the comparison frame, as {score_name}. "
         f"Intervals are 95% stratified-bootstrap CIs ({reps} resamples, rliable); curves show the mean across runs.",
         _runs_section(runs, base),
-        _frames_section(runs, base, grids, None if normalize == "raw" else task_range),
-        _aggregate_section(table, names, digits, shared),
+        _frames_section(runs, base, grids, None if normalize == "raw" else task_range, group_by),
+        _aggregate_section(table, names, digits, shared, final, across_tasks),
         _improvement_section(poi, methods),
     ]) + "\n"
 

@@ -15,7 +15,8 @@ COLUMNS = {"return": "episode_reward", "success": "success_rate"}
 # Config keys that runs of one method may differ in without changing what they learn (prefixes end in ".").
 BOOKKEEPING = ("seed", "resume", "device", "save_video", "checkpoint_every_frames", "log_every_updates", "wandb.",
                "replay.save", "replay.prefetch")
-DMC_BOUNDS = (0.0, 1000.0)  # dm_control rewards are in [0, 1] per step over 1000-step episodes
+DMC_EPISODE_FRAMES = 1000  # dm_control's episode, for a config.yaml without task.episode_frames
+FEW_RUNS = 5  # below this many runs a percentile bootstrap CI covers the mean far less often than 95%
 
 
 class CompareError(Exception):
@@ -34,6 +35,8 @@ class Run:
     eval_every_frames: int
     evals: pd.DataFrame  # eval.csv rows plus `point`, the eval_every_frames grid frame they belong to
     settings: dict  # the flattened config.yaml without the keys that cannot change results (BOOKKEEPING)
+    episode_frames: Optional[int] = None  # simulator steps per episode (DMC's maximum return)
+    duplicate_of: Optional[Path] = None  # set when another run of the same task, method and seed is kept instead
 
     @property
     def last_frame(self) -> Optional[int]:
@@ -43,12 +46,14 @@ class Run:
     def status(self) -> str:
         if self.last_frame is None:
             return "crashed"
+        if self.duplicate_of is not None:
+            return "duplicate"
         # The trainer evaluates once more when training ends, so a finished run's last eval is at >= planned.
         return "complete" if self.last_frame >= self.planned_frames else "incomplete"
 
     @property
     def included(self) -> bool:
-        return self.last_frame is not None
+        return self.last_frame is not None and self.duplicate_of is None
 
 
 def find_run_dirs(paths: Sequence[Path]) -> list[Path]:
@@ -97,9 +102,11 @@ def load_run(path: Path, group_by: Sequence[str] = ("aux",)) -> Run:
 
     planned = OmegaConf.select(cfg, "num_train_frames", default=None) or get("task.num_train_frames")
     eval_every = int(OmegaConf.select(cfg, "eval_every_frames", default=None) or 1)  # absent: exact frames
+    episode_frames = OmegaConf.select(cfg, "task.episode_frames", default=None)
     return Run(path=path, task=str(get("task.name")), method="+".join(str(get(f"{g}.name")) for g in group_by),
                seed=int(get("seed")), planned_frames=int(planned), eval_every_frames=eval_every,
-               evals=_read_evals(path, eval_every), settings=_settings(cfg))
+               evals=_read_evals(path, eval_every), settings=_settings(cfg),
+               episode_frames=int(episode_frames) if episode_frames is not None else None)
 
 
 def _settings(cfg) -> dict:
@@ -128,9 +135,42 @@ def setting_conflicts(runs: Sequence[Run]) -> dict[tuple[str, str], list[str]]:
     return conflicts
 
 
+def method_differences(runs: Sequence[Run], group_by: Sequence[str] = ("aux",)) -> dict[str, list[str]]:
+    """Per task: 'key (method: value | ...)' for each setting outside the `group_by` groups that differs between
+    its methods (e.g. eval_policy or agent.nstep): a confound of the comparison, not a difference of methods."""
+    out = {}
+    for task in sorted({r.task for r in runs if r.included}):
+        group = [r for r in runs if r.included and r.task == task]
+        method_keys = tuple(f"{g}." for g in group_by)
+        names = sorted(n for n in set().union(*(r.settings for r in group)) if not n.startswith(method_keys))
+        methods = sorted({r.method for r in group})
+        out[task] = []
+        for name in names:
+            values = {m: ", ".join(sorted({str(r.settings.get(name)) for r in group if r.method == m}))
+                      for m in methods}
+            if len(set(values.values())) > 1:
+                out[task].append(f"{name} ({' | '.join(f'{m}: {v}' for m, v in values.items())})")
+    return out
+
+
+def _mark_duplicates(runs: list[Run]) -> None:
+    """Keep one run per (task, method, seed), the one that got furthest (then the last by path); mark the rest."""
+    groups: dict[tuple[str, str, int], list[Run]] = defaultdict(list)
+    for run in runs:
+        if run.last_frame is not None:
+            groups[(run.task, run.method, run.seed)].append(run)
+    for group in groups.values():
+        kept = max(group, key=lambda r: (r.last_frame, str(r.path)))
+        for run in group:
+            if run is not kept:
+                run.duplicate_of = kept.path
+
+
 def load_runs(paths: Sequence[Path | str], group_by: Sequence[str] = ("aux",)) -> list[Run]:
-    """All runs found under `paths` (run or sweep directories), crashed ones included."""
-    return [load_run(p, group_by) for p in find_run_dirs([Path(p) for p in paths])]
+    """All runs found under `paths` (run or sweep directories), crashed ones and duplicate seeds included."""
+    runs = [load_run(p, group_by) for p in find_run_dirs([Path(p) for p in paths])]
+    _mark_duplicates(runs)
+    return runs
 
 
 def eval_grid(runs: Sequence[Run], frame: Optional[int] = None) -> dict[str, np.ndarray]:
@@ -151,6 +191,8 @@ def task_bounds(runs: Sequence[Run], metric: str, normalize: str,
                 overrides: Optional[dict[str, tuple[float, float]]] = None) -> dict[str, tuple[float, float]]:
     """Per task (lo, hi) so that score = (value - lo) / (hi - lo); raw and success leave values unchanged."""
     overrides = overrides or {}
+    if overrides and normalize != "minmax":
+        raise CompareError(f"--bounds sets min-max bounds: use it with --normalize minmax, not {normalize}.")
     tasks = sorted({r.task for r in runs if r.included})
     unknown = set(overrides) - set(tasks)
     if unknown:
@@ -165,7 +207,13 @@ def task_bounds(runs: Sequence[Run], metric: str, normalize: str,
         elif metric == "success":
             lo, hi = 0.0, 1.0
         elif task.split("/", 1)[0] == "dmc":
-            lo, hi = DMC_BOUNDS
+            # dm_control pays at most 1 per simulator step: the maximum return is the episode's length in frames.
+            lengths = {r.episode_frames or DMC_EPISODE_FRAMES for r in runs if r.included and r.task == task}
+            if len(lengths) > 1:
+                raise CompareError(f"task {task}: its runs' task.episode_frames are {sorted(lengths)}, so their "
+                                   f"maximum returns differ; compare runs of one episode length, or pass "
+                                   f"--bounds {task}=LO:HI.")
+            lo, hi = 0.0, float(lengths.pop())
         else:
             values = pd.concat([r.evals[COLUMNS[metric]] for r in runs if r.included and r.task == task])
             lo, hi = float(values.min()), float(values.max())
@@ -202,7 +250,8 @@ def final_scores(curves: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str
 
 
 def seed_report(runs: Sequence[Run]) -> dict[str, dict[str, tuple[list[int], list[int], list[int]]]]:
-    """Per task and method: included seeds, seeds other methods have but this one lacks, and duplicated seeds."""
+    """Per task and method: included seeds, seeds other methods have but this one lacks, and duplicated seeds (of
+    which one run each is included)."""
     report = {}
     for task in sorted({r.task for r in runs}):
         included = [r for r in runs if r.included and r.task == task]
@@ -210,6 +259,6 @@ def seed_report(runs: Sequence[Run]) -> dict[str, dict[str, tuple[list[int], lis
         report[task] = {}
         for method in sorted({r.method for r in runs if r.task == task}):
             seeds = sorted(r.seed for r in included if r.method == method)
-            dupes = sorted({s for s in seeds if seeds.count(s) > 1})
+            dupes = sorted({r.seed for r in runs if r.task == task and r.method == method and r.duplicate_of})
             report[task][method] = (seeds, sorted(all_seeds - set(seeds)), dupes)
     return report

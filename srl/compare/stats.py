@@ -14,13 +14,17 @@ ALL_TASKS = "all"
 
 
 def _bootstrap(score_dict: dict, func, reps: int, seed: int) -> tuple[dict, dict]:
-    """rliable's stratified bootstrap; its resampling draws from NumPy's global RNG, so seed that."""
+    """rliable's stratified bootstrap; its resampling draws from NumPy's global RNG, so seed that (and restore it)."""
+    state = np.random.get_state()
     np.random.seed(seed)
-    with warnings.catch_warnings():
-        # Mann-Whitney on resamples where every score ties (e.g. all successes) warns about its p-value; PoI uses
-        # only the U statistic.
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return library.get_interval_estimates(score_dict, func, reps=reps)
+    try:
+        with warnings.catch_warnings():
+            # Mann-Whitney on resamples where every score ties (e.g. all successes) warns about its p-value; PoI uses
+            # only the U statistic.
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return library.get_interval_estimates(score_dict, func, reps=reps)
+    finally:
+        np.random.set_state(state)
 
 
 def _column(scores: np.ndarray) -> np.ndarray:
@@ -69,9 +73,11 @@ def common_tasks(final: dict[str, dict[str, np.ndarray]]) -> list[str]:
     return [t for t, by_method in final.items() if set(by_method) == methods]
 
 
-def aggregate(final: dict[str, dict[str, np.ndarray]], reps: int = 1000, seed: int = 0) -> pd.DataFrame:
-    """Tidy table (task, method, metric, value, lo, hi) of n_runs and the four aggregates per task and over tasks."""
-    shared = common_tasks(final)
+def aggregate(final: dict[str, dict[str, np.ndarray]], reps: int = 1000, seed: int = 0,
+              across_tasks: bool = True) -> pd.DataFrame:
+    """Tidy table (task, method, metric, value, lo, hi) of n_runs and the four aggregates per task and, with
+    `across_tasks`, over the tasks every method has."""
+    shared = common_tasks(final) if across_tasks else []
     rows = []
     for method in method_order(final):
         tasks = [t for t in final if method in final[t]]
@@ -91,14 +97,14 @@ def aggregate(final: dict[str, dict[str, np.ndarray]], reps: int = 1000, seed: i
 
 def probability_of_improvement(final: dict[str, dict[str, np.ndarray]], reps: int = 1000,
                                seed: int = 0) -> pd.DataFrame:
-    """Tidy table (task, x, y, value, lo, hi) of P(X > Y) for every ordered pair, per task and over tasks."""
-    shared = common_tasks(final)
+    """Tidy table (task, x, y, value, lo, hi) of P(X > Y) for every ordered pair, per task and over the tasks the
+    pair shares (a method that ran fewer tasks leaves the other pairs' averages alone)."""
     rows = []
     for x, y in itertools.combinations(method_order(final), 2):
         tasks = [t for t in final if x in final[t] and y in final[t]]
         if not tasks:
             continue
-        across = [i for i, t in enumerate(tasks) if t in shared]
+        across = list(range(len(tasks)))
         # Rounded: two means of the same values summed in another order differ by ~1e-16 and must count as a tie.
         arrays = [_column(np.round(final[t][m], 9)) for m in (x, y) for t in tasks]
         point, ci = _bootstrap({f"{x},{y}": arrays}, functools.partial(_improvements, across=across), reps, seed)
