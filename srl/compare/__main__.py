@@ -31,13 +31,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="eval column to score: episode_reward or success_rate (default: return, or success "
                              "with --normalize success)")
     parser.add_argument("--normalize", choices=("raw", "minmax", "success"), default="minmax",
-                        help="raw values; minmax per task (DMC [0, 1000], success [0, 1], else min/max over the "
-                             "task's runs); success = success rate as is (default: minmax)")
+                        help="raw values; minmax per task (DMC [0, episode frames], success [0, 1], else min/max over "
+                             "the task's runs); success = success rate as is (default: minmax)")
     parser.add_argument("--bounds", type=_bounds, action="append", default=[], metavar="TASK=LO:HI",
-                        help="min-max bounds for a task, repeatable, e.g. metaworld/door-open=0:4500")
+                        help="min-max bounds for a task (with --normalize minmax), repeatable, e.g. "
+                             "metaworld/door-open=0:4500")
     parser.add_argument("--reps", type=int, default=1000, metavar="N", help="bootstrap resamples (default: 1000)")
     parser.add_argument("--frame", type=int, metavar="F",
-                        help="compare at the last common eval point at or before this frame")
+                        help="compare at the last common eval point (a multiple of eval_every_frames) at or before "
+                             "this frame")
     parser.add_argument("--group-by", default="aux", metavar="GROUPS",
                         help="comma-separated config groups whose .name forms the method, e.g. agent,aux "
                              "(default: aux)")
