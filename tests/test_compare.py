@@ -232,6 +232,17 @@ def test_raw_returns_of_several_tasks_get_no_across_task_rows(tmp_path):
         compare([tmp_path], tmp_path / "out", normalize="raw", bounds={"dmc/walker_run": (0, 1000)}, reps=REPS)
 
 
+def test_a_dotted_group_by_key_splits_an_ablation_into_methods(tmp_path):
+    for seed in range(4):
+        horizon = 1 + seed % 2  # seeds 0, 2 at horizon 1; 1, 3 at horizon 2
+        write_run(tmp_path, "dmc/walker_run", "srl", seed, [0, 100 * horizon + seed], extra=f"  horizon: {horizon}\n")
+    pooled = compare([tmp_path], tmp_path / "pooled", reps=REPS)
+    assert "**settings differ: aux.horizon (1 | 2)**" in pooled
+    split = compare([tmp_path], tmp_path / "split", group_by=("aux", "aux.horizon"), reps=REPS)
+    assert "| dmc/walker_run | srl+aux.horizon=2 | 2 | 1, 3 |" in split and "settings differ" not in split
+    assert "Settings that differ between methods" not in split
+
+
 def test_cli_writes_the_report(tmp_path):
     sweep = tmp_path / "sweep"
     rng = np.random.default_rng(1)

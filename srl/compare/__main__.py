@@ -41,8 +41,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="compare at the last common eval point (a multiple of eval_every_frames) at or before "
                              "this frame")
     parser.add_argument("--group-by", default="aux", metavar="GROUPS",
-                        help="comma-separated config groups whose .name forms the method, e.g. agent,aux "
-                             "(default: aux)")
+                        help="comma-separated config groups whose .name forms the method, e.g. agent,aux, or "
+                             "dotted keys for an ablation, e.g. aux,aux.horizon (default: aux)")
     args = parser.parse_args(argv)
     args.metric = args.metric or ("success" if args.normalize == "success" else "return")
     return args

@@ -90,8 +90,14 @@ def _read_evals(path: Path, eval_every: int) -> pd.DataFrame:
     return evals.drop_duplicates("point", keep="last").reset_index(drop=True)
 
 
+def _defines_method(key: str, group_by: Sequence[str]) -> bool:
+    """Whether a flattened config key is part of the method label: a group's key, or a named dotted key."""
+    return any(key == g or ("." not in g and key.startswith(f"{g}.")) for g in group_by)
+
+
 def load_run(path: Path, group_by: Sequence[str] = ("aux",)) -> Run:
-    """Read one run directory; `group_by` lists the config groups whose `.name` form the method label."""
+    """Read one run directory; `group_by` lists config groups (their `.name` labels the method) and dotted keys
+    (`aux.horizon`: labelled `aux.horizon=2`), joined by '+'."""
     cfg = OmegaConf.load(path / "config.yaml")
 
     def get(key: str):
@@ -103,7 +109,8 @@ def load_run(path: Path, group_by: Sequence[str] = ("aux",)) -> Run:
     planned = OmegaConf.select(cfg, "num_train_frames", default=None) or get("task.num_train_frames")
     eval_every = int(OmegaConf.select(cfg, "eval_every_frames", default=None) or 1)  # absent: exact frames
     episode_frames = OmegaConf.select(cfg, "task.episode_frames", default=None)
-    return Run(path=path, task=str(get("task.name")), method="+".join(str(get(f"{g}.name")) for g in group_by),
+    method = "+".join(f"{g}={get(g)}" if "." in g else str(get(f"{g}.name")) for g in group_by)
+    return Run(path=path, task=str(get("task.name")), method=method,
                seed=int(get("seed")), planned_frames=int(planned), eval_every_frames=eval_every,
                evals=_read_evals(path, eval_every), settings=_settings(cfg),
                episode_frames=int(episode_frames) if episode_frames is not None else None)
@@ -141,8 +148,7 @@ def method_differences(runs: Sequence[Run], group_by: Sequence[str] = ("aux",)) 
     out = {}
     for task in sorted({r.task for r in runs if r.included}):
         group = [r for r in runs if r.included and r.task == task]
-        method_keys = tuple(f"{g}." for g in group_by)
-        names = sorted(n for n in set().union(*(r.settings for r in group)) if not n.startswith(method_keys))
+        names = sorted(n for n in set().union(*(r.settings for r in group)) if not _defines_method(n, group_by))
         methods = sorted({r.method for r in group})
         out[task] = []
         for name in names:
