@@ -27,7 +27,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # srl, also when it is not installed
-from srl.evaluate import env_state  # noqa: E402
+from srl.belief.learner import RunningBelief, env_state  # noqa: E402
 
 MOVE = {(1, 0): (0.0, -1.0), (0, 1): (1.0, 0.0), (0, 0): (0.0, 0.0)}  # (drow, dcol) -> action (gridworld.py)
 
@@ -77,20 +77,18 @@ def cell_latents(env, agent, size: int, frame_stack: int) -> torch.Tensor:
 
 def final_belief(env, agent, task, rollouts: int, step: int) -> torch.Tensor:
     """μ (d,) of the belief after one meta-episode the policy acts with draws at the step's σ."""
-    learner = agent.belief
     env.unwrapped.set_task(task.params)
-    state, context = learner.reset(agent.device)
+    belief = RunningBelief(agent)
     for _ in range(rollouts):
         obs, _ = env.reset()
+        belief.start_rollout(obs, env)
         done = False
         while not done:
-            z = agent.belief_input(obs, env_state(agent, env))
-            action = agent.act(obs, step, eval_mode=True, context=context, sample=True)
+            action = agent.act(obs, step, eval_mode=True, context=belief.context, sample=True)
             obs, reward, terminated, truncated, _ = env.step(action)
-            z_next = agent.belief_input(obs, env_state(agent, env))
-            state, context = learner.observe(state, z, torch.as_tensor(action).unsqueeze(0), reward, z_next)
+            belief.observe(action, reward, obs, env)
             done = terminated or truncated
-    return learner.head.belief(state)[0][0]
+    return agent.belief.head.belief(belief.state)[0][0]
 
 
 def load_run(run_dir: Path, refuse: Callable[[Any], str | None], seed: int = 0) -> tuple[dict, Any, Any, Any]:

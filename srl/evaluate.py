@@ -6,7 +6,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
+
+from srl.belief.learner import RunningBelief
 
 if TYPE_CHECKING:  # annotations only: episodes need none of these modules at run time
     import gymnasium as gym
@@ -23,11 +24,6 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 20, scale: int 
     with imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1, quality=7) as writer:
         for frame in frames:
             writer.append_data(np.ascontiguousarray(frame.transpose(1, 2, 0).repeat(scale, 0).repeat(scale, 1)))
-
-
-def env_state(agent: DrQV2Agent, env: gym.Env) -> np.ndarray | None:
-    """The env's state when the agent's belief reads it (belief.input=state), else None."""
-    return env.unwrapped.state() if agent.state_dim else None
 
 
 def run_episodes(env: gym.Env, agent: DrQV2Agent, num_episodes: int, step: int, video_path: Path | None = None,
@@ -67,28 +63,23 @@ def run_meta_episodes(env: gym.Env, agent: DrQV2Agent, tasks: list[Task], rollou
                       video_path: Path | None = None, sample: bool = False, repeats: int = 1) -> dict:
     """`repeats` meta-episodes of `rollouts` rollouts per task with the policy mean (draws at the step's σ with
     `sample`), the belief reset per meta-episode; per-rollout summary; video of the first task's first meta-episode."""
-    belief = agent.belief
     returns = np.zeros((len(tasks), repeats, rollouts))
     successes = np.zeros((len(tasks), repeats, rollouts), bool)
     lengths, has_success = [], False
     frames = [] if video_path is not None else None
     for (i, task), j in itertools.product(enumerate(tasks), range(repeats)):
         env.unwrapped.set_task(task.params)
-        state, context = belief.reset(agent.device) if belief is not None else (None, None)
+        belief = RunningBelief(agent)
         for k in range(rollouts):
             obs, info = env.reset()
-            z = agent.belief_input(obs, env_state(agent, env)) if belief is not None else None
+            belief.start_rollout(obs, env)
             if frames is not None and i == j == 0:
                 frames.append(obs[-3:])
             done, length = False, 0
             while not done:
-                action = agent.act(obs, step, eval_mode=True, context=context, sample=sample)
+                action = agent.act(obs, step, eval_mode=True, context=belief.context, sample=sample)
                 obs, reward, terminated, truncated, info = env.step(action)
-                if belief is not None:
-                    z_next = agent.belief_input(obs, env_state(agent, env))
-                    action_t = torch.as_tensor(action, device=agent.device).unsqueeze(0)
-                    state, context = belief.observe(state, z, action_t, reward, z_next)
-                    z = z_next
+                belief.observe(action, reward, obs, env)
                 returns[i, j, k] += float(reward)
                 length += 1
                 done = terminated or truncated

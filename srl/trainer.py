@@ -16,11 +16,12 @@ from tqdm import tqdm
 
 from srl.agent import DrQV2Agent, NonFiniteError, keep_freed_memory, resolve_device
 from srl.belief.imagine import IMAGINARY_TASK, ImaginaryTask
+from srl.belief.learner import RunningBelief, env_state
 from srl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from srl.config import TrainConfig
 from srl.drm import DrMAgent
 from srl.envs import make_env
-from srl.evaluate import env_state, run_episodes, run_meta_splits
+from srl.evaluate import run_episodes, run_meta_splits
 from srl.logger import Logger
 from srl.replay import ReplayBuffer, ReplayLoader
 from srl.signals import StopSignals
@@ -176,7 +177,7 @@ class Trainer:
         self.meta_step = 0  # transitions so far in it
         self.meta_task: Task | None = None
         self.imaginary: ImaginaryTask | None = None  # the meta-episode's imaginary task (imagine.collect), if any
-        self.belief_state = self.context = self.z = None
+        self.belief = RunningBelief(self.agent)  # what the agent believes in the current meta-episode
         self.step = self.episode = 0
         self.elapsed = 0.0  # training seconds before this process (resumed runs)
         self.last_eval_step = -1
@@ -325,7 +326,7 @@ class Trainer:
                 if stop.received is not None:  # the unfinished episode is not stored; a resumed run starts anew
                     self.save()
                     stop.stop()
-                action = self.agent.act(obs, self.step, eval_mode=False, context=self.context)
+                action = self.agent.act(obs, self.step, eval_mode=False, context=self.belief.context)
                 if self.step >= seed_steps and self.step % cfg.agent.update_every_steps == 0 \
                         and self.replay.num_episodes > 0:
                     for k, v in self._update().items():
@@ -432,33 +433,30 @@ class Trainer:
 
     def _begin_episode(self, seed: int | None = None) -> np.ndarray:
         """Reset the env and start an episode in the replay; first, at a meta-episode start, draw its task."""
-        belief = self.agent.belief
         if self.family is not None and self.rollout == 0:
             self.meta_step = 0
             rng = np.random.default_rng([self.cfg.seed, self.meta_episode])
             self.meta_task = self.family.sample("oracle" if self.cfg.meta.oracle else "train", rng)
             self.env.unwrapped.set_task(self.meta_task.params)
-            if belief is not None:
-                self.belief_state, self.context = belief.reset(self.agent.device)
+            self.belief = RunningBelief(self.agent)
             self.imaginary = self._imaginary_task()
         obs, _ = self.env.reset(seed=seed)
         state = env_state(self.agent, self.env)
         self.replay.add_first(obs[-3:], state)
-        if belief is not None:
-            self.z = self.agent.belief_input(obs, state)
+        self.belief.start_rollout(obs, self.env)
         return obs
 
     def _imaginary_task(self) -> ImaginaryTask | None:
         """With probability imagine.collect, once updates run, an imaginary task for the new meta-episode (LDM's
         mixture workers): the env keeps the drawn training task's dynamics, the decoder pays the rewards."""
-        belief, cfg = self.agent.belief, self.cfg
-        if belief is None or belief.imaginer is None or cfg.imagine.collect == 0 or self.replay.num_episodes == 0 \
+        learner, cfg = self.agent.belief, self.cfg
+        if learner is None or learner.imaginer is None or cfg.imagine.collect == 0 or self.replay.num_episodes == 0 \
                 or self.step < cfg.agent.num_seed_frames // cfg.task.action_repeat:
             return None
         rng = np.random.default_rng([cfg.seed, self.meta_episode, 1])
         if rng.random() >= cfg.imagine.collect:
             return None
-        n = belief.imaginer.n_sources
+        n = learner.imaginer.n_sources
         sources = self.replay.sample_meta(2 * n, 1, rng) if n else {}  # whole meta-episodes; n distinct tasks of them
         return self.agent.imaginary_task({k: torch.as_tensor(v, device=self.agent.device) for k, v in sources.items()})
 
@@ -468,14 +466,8 @@ class Trainer:
         if self.family is None:
             self.replay.add(action, reward, discount, obs[-3:])
             return reward
-        belief, state = self.agent.belief, env_state(self.agent, self.env)
-        if belief is not None:
-            z_next = self.agent.belief_input(obs, state)
-            action_t = torch.as_tensor(action, device=self.agent.device).unsqueeze(0)
-            if self.imaginary is not None:
-                reward = self.imaginary.reward(self.z, action_t, z_next)
-            self.belief_state, self.context = belief.observe(self.belief_state, self.z, action_t, reward, z_next)
-            self.z = z_next
+        state = env_state(self.agent, self.env)
+        reward = self.belief.observe(action, reward, obs, self.env, self.imaginary)
         task_id = IMAGINARY_TASK if self.imaginary is not None else self.meta_task.id
         self.replay.add(action, reward, discount, obs[-3:], state, task_id=task_id, meta_id=self.meta_episode,
                         rollout=self.rollout, meta_step=self.meta_step)

@@ -308,6 +308,13 @@ def test_meta_episodes_collected_in_imaginary_tasks_train_the_policy_but_not_the
     only = dict(batch, meta_task=torch.full_like(batch["meta_task"], IMAGINARY_TASK))
     ctx_only = learner.policy_context(only, encode_stub)
     assert ctx_only.loss.item() == 0.0 and set(ctx_only.metrics) == set(ctx.metrics)
+    # Nor does it move SDVT's running composition ȳ, which real meta-episodes do.
+    gmm = tiny_learner("gmm")
+    start = gmm.head.y_mean.clone()
+    gmm.policy_context(only, encode_stub)
+    assert torch.equal(gmm.head.y_mean, start) and gmm.head.training
+    gmm.policy_context(batch, encode_stub)
+    assert not torch.equal(gmm.head.y_mean, start)
 
 
 def test_imaginary_sources_skip_imaginary_meta_episodes():

@@ -10,14 +10,20 @@ an imaginary task (task id IMAGINARY_TASK, imagine.collect): the policy learns f
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from srl.belief.base import BeliefHead, Transitions
 from srl.belief.imagine import IMAGINARY_TASK, ImaginaryTask, Imaginer
 from srl.belief.normalize import RunningNorm
+
+if TYPE_CHECKING:
+    import gymnasium as gym
+
+    from srl.agent import DrQV2Agent
 
 
 @dataclass
@@ -110,8 +116,15 @@ class BeliefLearner(nn.Module):
         if bool(real.all()):
             return self.head.loss(seq, mask, states)
         if not bool(real.any()):
-            # All imaginary (rare): no gradient for the head, but its metrics still enter the per-episode means.
-            loss, metrics = self.head.loss(seq, mask, states)
+            # All imaginary (rare): its metrics still enter the per-episode means, but no gradient or statistic (SDVT's
+            # running composition ȳ, which its imaginer draws from) may come of it.
+            training = self.head.training
+            self.head.eval()
+            try:
+                with torch.no_grad():
+                    loss, metrics = self.head.loss(seq, mask, states)
+            finally:
+                self.head.train(training)
             return loss * 0.0, metrics
         rows = real.nonzero().squeeze(1)
         sub = seq.map(lambda x: x[rows])
@@ -185,3 +198,40 @@ def distinct_tasks(task: Tensor, n: int) -> Tensor | None:
             if len(picked) == n:
                 return torch.tensor(picked, device=task.device)
     return None
+
+
+def env_state(agent: DrQV2Agent, env: gym.Env) -> np.ndarray | None:
+    """The env's state when the agent's belief reads it (belief.input=state), else None."""
+    return env.unwrapped.state() if agent.state_dim else None
+
+
+class RunningBelief:
+    """The belief an agent carries while it acts through one meta-episode: made at its start, kept across its
+    rollouts. For an agent without a belief it holds nothing and changes nothing."""
+
+    def __init__(self, agent: DrQV2Agent) -> None:
+        self.agent, self.learner = agent, agent.belief
+        self.state, self.context = self.learner.reset(agent.device) if self.learner is not None else (None, None)
+        self.z: Tensor | None = None  # (1, D) what the belief read of the last step
+
+    def start_rollout(self, obs: np.ndarray, env: gym.Env) -> None:
+        """`env` was reset to `obs`: the next transition starts there (the belief itself carries on)."""
+        if self.learner is not None:
+            self.z = self._read(obs, env)
+
+    def observe(self, action: np.ndarray, reward: float, obs: np.ndarray, env: gym.Env,
+                imaginary: ImaginaryTask | None = None) -> float:
+        """One step of `env` that reached `obs`; returns the reward the belief saw: the imaginary task's, if given."""
+        if self.learner is None:
+            return reward
+        z_next = self._read(obs, env)
+        action_t = torch.as_tensor(action, device=self.agent.device).unsqueeze(0)
+        if imaginary is not None:
+            reward = imaginary.reward(self.z, action_t, z_next)
+        self.state, self.context = self.learner.observe(self.state, self.z, action_t, reward, z_next)
+        self.z = z_next
+        return reward
+
+    def _read(self, obs: np.ndarray, env: gym.Env) -> Tensor:
+        """(1, ·): z of obs, or the env's state with belief.input=state."""
+        return self.agent.belief_input(obs, env_state(self.agent, env))
