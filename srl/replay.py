@@ -222,6 +222,11 @@ class ReplayBuffer:
         per_slot = sum(array.nbytes for array in arrays) // self.num_slots
         return self._num_slots_used * per_slot
 
+    @property
+    def next_index(self) -> int:
+        """The index the next stored episode gets: one more than that of every episode stored so far."""
+        return self._next_index
+
     def max_meta_id(self) -> int:
         """The largest meta-episode id stored (-1 when none)."""
         if not self.meta or not self._episodes:
@@ -431,6 +436,14 @@ class ReplayBuffer:
         """Delete every episode file (a run restarting from step 0 without a checkpoint)."""
         for _, _, path in self._episode_files():
             path.unlink(missing_ok=True)
+
+    def delete_episodes_from(self, index: int) -> None:
+        """Before load(): delete the episode files from `index` on (stored after the checkpoint a run resumes from);
+        the next episode stored gets `index`."""
+        for i, _, path in self._episode_files():
+            if i >= index:
+                path.unlink(missing_ok=True)
+        self._next_index = index
 
     def delete_files_older_than_loaded(self) -> None:
         """After load(): delete episode files older than the oldest loaded one (evicted before a crash deleted them,

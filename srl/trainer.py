@@ -241,6 +241,10 @@ class Trainer:
         set_rng_state(payload["rng"])
         self.meta_episode = int(payload.get("meta_episode", 0))
         if self.replay.save_dir is not None:
+            # Episodes stored after the checkpoint go, as its log rows do: the frames they hold are collected again,
+            # and learning from both would give the run more experience than its frame count says.
+            if "replay_next_index" in payload:
+                self.replay.delete_episodes_from(payload["replay_next_index"])
             self.replay.load()
             # Episodes evicted just before a crash could delete them no longer fit; without this they would stay on
             # disk forever, outside the buffer.
@@ -255,7 +259,7 @@ class Trainer:
                    "frame": self.frame, "elapsed": self.elapsed + time.time() - self.start_time,
                    "rng": rng_state(), "config": self.config_yaml, "task": self.cfg.task.name,
                    "obs_shape": list(self.obs_shape), "action_dim": self.action_dim, "env_faults": self.env_faults,
-                   "meta_episode": self.meta_episode}
+                   "meta_episode": self.meta_episode, "replay_next_index": self.replay.next_index}
         latest = self.run_dir / CHECKPOINT
         tmp = self.run_dir / f".{CHECKPOINT}.new"
         save_checkpoint(tmp, payload)

@@ -114,6 +114,34 @@ def test_restart_before_first_checkpoint_drops_stale_rows_and_episodes(tmp_path,
     assert len(list((run_dir / "replay").glob("*.npz"))) == len(train_rows) == trainer.episode
 
 
+def test_resume_drops_episodes_stored_after_the_checkpoint(tmp_path, monkeypatch):
+    """A run killed after a checkpoint resumes with the replay it had then, as with its logs: no experience that its
+    frame count does not count."""
+    run_dir = tmp_path / "r"
+    save, saves = Trainer.save, []
+
+    def save_twice_then_die(self):
+        if len(saves) == 2:
+            raise KeyboardInterrupt  # stands in for SIGKILL: nothing after this point runs
+        saves.append(self.step)
+        save(self)
+
+    monkeypatch.setattr(Trainer, "save", save_twice_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train(run_dir)
+    payload = load_checkpoint(run_dir / "checkpoint.pt")
+    assert len(list((run_dir / "replay").glob("*.npz"))) > payload["episode"]  # episodes stored after it
+    monkeypatch.undo()
+    cfg, text = config(run_dir)
+    resumed = Trainer(cfg, run_dir, text)
+    assert resumed.replay.num_episodes == len(list((run_dir / "replay").glob("*.npz"))) == payload["episode"]
+    assert len(resumed.replay) == payload["step"]  # checkpoints come at episode ends: every step is stored
+    resumed.train()
+    train_rows = rows(run_dir / "train.csv")
+    assert len(list((run_dir / "replay").glob("*.npz"))) == len(train_rows) == resumed.episode
+    assert len(resumed.replay) == sum(int(r["episode_length"]) for r in train_rows)
+
+
 def test_episodes_evicted_before_a_crash_are_deleted_on_resume(tmp_path):
     """Eviction deletes files after the new one is saved; a crash in between must not leave them forever."""
     frame = np.zeros((3, 4, 4), np.uint8)
