@@ -195,6 +195,7 @@ def evaluate(cfg: DictConfig) -> dict:
     except (ValueError, OmegaConfBaseException) as e:
         fail(str(e).strip())
     path = Path(cfg.checkpoint)
+    out = Path(cfg.out) if cfg.out is not None else path.parent / "eval.json"
     try:
         payload = load_checkpoint(path)
         train_cfg = config_from_yaml(payload["config"])
@@ -210,6 +211,10 @@ def evaluate(cfg: DictConfig) -> dict:
         if ignored:
             print(f"warning: {' '.join(ignored)} does not apply to a {'meta-RL' if train_cfg.is_meta else 'plain'} "
                   f"checkpoint and is ignored; {' and '.join(applies)} set how much is evaluated.", file=sys.stderr)
+        if cfg.viz and train_cfg.is_meta:
+            raise ValueError("viz=true draws a single-task agent's latents (closest pairs, saliency, PCA) and acts "
+                             "without a belief, so it does not take a meta-RL checkpoint: drop viz=true (for a "
+                             "meta-RL run, scripts/imaginary_reward_maps.py draws the decoder's reward maps).")
         check_device(cfg.device)
         if needs_gl(train_cfg.task.suite):
             setup_gl(train_cfg.render.backend)
@@ -220,7 +225,7 @@ def evaluate(cfg: DictConfig) -> dict:
         env = make_env(train_cfg.task, train_cfg.render, cfg.seed)
         torch.manual_seed(cfg.seed)  # the policy's draws (policy=sample) repeat as the env's do
         agent = agent_from_checkpoint(payload, train_cfg, env, path)
-        video = path.parent / "videos" / f"eval_{path.stem}.mp4" if cfg.video else None
+        video = out.with_suffix(".mp4") if cfg.video else None  # beside the summary: evaluations keep their own
         if train_cfg.is_meta:
             summary = evaluate_meta(env, agent, train_cfg, cfg, payload["step"], video)
         else:
@@ -240,7 +245,6 @@ def evaluate(cfg: DictConfig) -> dict:
                "seed": cfg.seed, **summary}
     text = json.dumps(summary, indent=2)
     print(text)
-    out = Path(cfg.out) if cfg.out is not None else path.parent / "eval.json"
     try:
         atomic_write_text(out, text + "\n")
     except OSError as e:

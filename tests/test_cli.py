@@ -69,7 +69,7 @@ def test_eval_prints_and_writes_summary(trained_run, tmp_path):
     assert {"episode_reward", "episode_reward_std", "episode_reward_min", "episode_reward_max",
             "episode_length", "success_rate"} <= set(summary)
     assert json.loads((trained_run / "eval.json").read_text()) == summary
-    assert (trained_run / "videos" / "eval_checkpoint.mp4").is_file()
+    assert (trained_run / "eval.mp4").is_file()  # beside the summary
     # `seed` fixes the policy's draws as well as the env: the same command gives the same scores.
     assert summary["seed"] == 0
     again = run("eval.py", f"checkpoint={trained_run / 'checkpoint.pt'}", "episodes=3", "policy=sample",

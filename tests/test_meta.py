@@ -407,6 +407,11 @@ def test_each_head_trains_and_evaluates_per_rollout(tmp_path, heads):
     assert len(summary["test"]["return"]) == len(summary["test"]["success"]) == 2
     assert 0 <= summary["test"]["never_solved"] <= 7
     assert summary["episode_reward"] == summary["test"]["return"][-1]
+    if heads == HEAD_RUNS["gru"]:  # viz=true has no belief to act with: refused before anything is written
+        (run_dir / "eval.json").unlink()
+        result = run(str(ROOT / "eval.py"), f"checkpoint={run_dir / 'checkpoint.pt'}", "viz=true", cwd=tmp_path)
+        assert result.returncode != 0 and "does not take a meta-RL checkpoint" in result.stderr
+        assert not (run_dir / "eval.json").exists() and not (run_dir / "viz").exists()
 
 
 def test_meta_run_logs_rollouts_and_resumes_with_fresh_meta_episode_ids(tmp_path):
