@@ -241,6 +241,12 @@ def test_a_dotted_group_by_key_splits_an_ablation_into_methods(tmp_path):
     split = compare([tmp_path], tmp_path / "split", group_by=("aux", "aux.horizon"), reps=REPS)
     assert "| dmc/walker_run | srl+aux.horizon=2 | 2 | 1, 3 |" in split and "settings differ" not in split
     assert "Settings that differ between methods" not in split
+    # A run without the key (another loss) keeps its plain label; a key no run has is a typo.
+    write_run(tmp_path, "dmc/walker_run", "none", 0, [0, 50])
+    mixed = compare([tmp_path], tmp_path / "mixed", group_by=("aux", "aux.horizon"), reps=REPS)
+    assert "| dmc/walker_run | none | 1 | 0 |" in mixed and "| dmc/walker_run | srl+aux.horizon=1 | 2 | 0, 2 |" in mixed
+    with pytest.raises(CompareError, match="no run's config.yaml has `aux.horizn`"):
+        compare([tmp_path], tmp_path / "typo", group_by=("aux", "aux.horizn"), reps=REPS)
 
 
 def test_cli_writes_the_report(tmp_path):

@@ -109,10 +109,13 @@ def load_run(path: Path, group_by: Sequence[str] = ("aux",)) -> Run:
     planned = OmegaConf.select(cfg, "num_train_frames", default=None) or get("task.num_train_frames")
     eval_every = int(OmegaConf.select(cfg, "eval_every_frames", default=None) or 1)  # absent: exact frames
     episode_frames = OmegaConf.select(cfg, "task.episode_frames", default=None)
-    method = "+".join(f"{g}={get(g)}" if "." in g else str(get(f"{g}.name")) for g in group_by)
+    settings = _settings(cfg)
+    # A dotted key the run's config lacks (aux.horizon of an aux=none run) stays out of its label.
+    method = "+".join(f"{g}={settings[g]}" if "." in g else str(get(f"{g}.name"))
+                      for g in group_by if "." not in g or g in settings)
     return Run(path=path, task=str(get("task.name")), method=method,
                seed=int(get("seed")), planned_frames=int(planned), eval_every_frames=eval_every,
-               evals=_read_evals(path, eval_every), settings=_settings(cfg),
+               evals=_read_evals(path, eval_every), settings=settings,
                episode_frames=int(episode_frames) if episode_frames is not None else None)
 
 
@@ -175,6 +178,9 @@ def _mark_duplicates(runs: list[Run]) -> None:
 def load_runs(paths: Sequence[Path | str], group_by: Sequence[str] = ("aux",)) -> list[Run]:
     """All runs found under `paths` (run or sweep directories), crashed ones and duplicate seeds included."""
     runs = [load_run(p, group_by) for p in find_run_dirs([Path(p) for p in paths])]
+    for key in group_by:
+        if "." in key and runs and not any(key in r.settings for r in runs):
+            raise CompareError(f"no run's config.yaml has `{key}` (--group-by): check its spelling.")
     _mark_duplicates(runs)
     return runs
 
