@@ -268,12 +268,13 @@ def register_configs(extra_tasks: tuple[str, ...] = ()) -> None:
 
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
-    for name, schema in AGENT_SCHEMAS.items():
-        cs.store(group="agent", name=f"{name}_schema", node=schema)
-    # Each group entry's schema is `<group>/<name>_schema`, the first default of cfgs/<group>/<name>.yaml.
-    for group, registry in (("aux", losses.REGISTRY), ("belief", belief.REGISTRY), ("imagine", belief.IMAGINERS)):
+    # Each group entry's schema is `schema/<group>/<name>`, the first default of cfgs/<group>/<name>.yaml. Apart
+    # from the group, so that no schema is an option of it (`aux=dbc_schema` would run its defaults, name and all).
+    schemas = {"agent": {name: (schema, None) for name, schema in AGENT_SCHEMAS.items()}, "aux": losses.REGISTRY,
+               "belief": belief.REGISTRY, "imagine": belief.IMAGINERS}
+    for group, registry in schemas.items():
         for name, (schema, _) in registry.items():
-            cs.store(group=group, name=f"{name}_schema", node=schema)
+            cs.store(group=f"schema/{group}", name=name, node=schema)
     for name in dict.fromkeys([*task_names(), *extra_tasks]):
         suite, task = name.split("/", 1)
         node, agent = TaskConfig(**task_preset(name)), agent_preset(name)

@@ -174,6 +174,7 @@ def test_corrupt_checkpoint_is_refused_and_kept(trained_run, tmp_path):
     ("replay.capacity=8", "replay.capacity=8 is invalid"),
     ("task=dmc/walker_wakl", "Did you mean: dmc/walker_walk"),
     ("precision=fp8", "precision"),
+    ("belief=gru_schema", "Could not find 'belief/gru_schema'"),  # schemas are no options: it ran belief=none
     ("task.reward_mode=shaped", "task.reward_mode"),
     ("task.image_size=7", "task.image_size=7 is invalid: it must be at least 15"),
     ("task=gym/CartPole-v1", "Discrete action space"),  # refused by the env, after validation: still clean

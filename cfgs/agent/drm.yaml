@@ -6,7 +6,7 @@
 #              the authors' Meta-World config also uses max_perturb_factor 0.95.
 #   adroit     expectile 0.7 (the authors' Adroit config); otherwise the defaults.
 defaults:
-  - drm_schema
+  - /schema/agent/drm@_here_
   - _self_
 
 name: drm

@@ -1,6 +1,6 @@
 # DrQ-v2 (Yarats et al. 2021), SPEC §1.
 defaults:
-  - drqv2_schema
+  - /schema/agent/drqv2@_here_
   - _self_
 
 name: drqv2

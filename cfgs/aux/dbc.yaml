@@ -1,6 +1,6 @@
 # Deep bisimulation for control (Zhang et al. 2021) on the DrQ-v2 backbone; SPEC §3.
 defaults:
-  - dbc_schema
+  - /schema/aux/dbc@_here_
   - _self_
 
 name: dbc

@@ -1,6 +1,6 @@
 # MICo (Castro et al. 2021); SPEC §3.
 defaults:
-  - mico_schema
+  - /schema/aux/mico@_here_
   - _self_
 
 name: mico

@@ -1,6 +1,6 @@
 # Plain DrQ-v2: no representation loss.
 defaults:
-  - none_schema
+  - /schema/aux/none@_here_
   - _self_
 
 name: none

@@ -1,6 +1,6 @@
 # SimSR (Zang et al. 2022); SPEC §3.
 defaults:
-  - simsr_schema
+  - /schema/aux/simsr@_here_
   - _self_
 
 name: simsr

@@ -1,6 +1,6 @@
 # Weak bisimulation metric (the SRL paper, eqs. 8-11); SPEC §3.
 defaults:
-  - srl_schema
+  - /schema/aux/srl@_here_
   - _self_
 
 name: srl

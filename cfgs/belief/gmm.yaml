@@ -1,6 +1,6 @@
 # SDVT Gaussian-mixture belief over K subtasks (SPEC §6).
 defaults:
-  - gmm_schema
+  - /schema/belief/gmm@_here_
   - _self_
 
 name: gmm

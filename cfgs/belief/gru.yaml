@@ -1,6 +1,6 @@
 # VariBAD recurrent belief (SPEC §6); decoder=false and the critic trains it: RL².
 defaults:
-  - gru_schema
+  - /schema/belief/gru@_here_
   - _self_
 
 name: gru

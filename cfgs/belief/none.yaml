@@ -1,6 +1,6 @@
 # No belief: plain single-task agent.
 defaults:
-  - none_schema
+  - /schema/belief/none@_here_
   - _self_
 
 name: none

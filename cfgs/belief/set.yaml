@@ -1,6 +1,6 @@
 # PEARL product-of-Gaussians belief (SPEC §6); decoder=false and the critic trains it: PEARL mode.
 defaults:
-  - set_schema
+  - /schema/belief/set@_here_
   - _self_
 
 name: set

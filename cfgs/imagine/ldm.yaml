@@ -1,6 +1,6 @@
 # Latent Dynamics Mixture: rewards decoded from mixtures of n training tasks' beliefs (needs a decoder).
 defaults:
-  - ldm_schema
+  - /schema/imagine/ldm@_here_
   - _self_
 
 name: ldm

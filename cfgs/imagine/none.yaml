@@ -1,6 +1,6 @@
 # No imaginary tasks.
 defaults:
-  - none_schema
+  - /schema/imagine/none@_here_
   - _self_
 
 name: none

@@ -1,6 +1,6 @@
 # SDVT virtual training: compositions y ~ Dirichlet(running mean of y) (needs belief=gmm).
 defaults:
-  - sdvt_schema
+  - /schema/imagine/sdvt@_here_
   - _self_
 
 name: sdvt
