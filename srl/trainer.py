@@ -66,13 +66,16 @@ def meta_eval_columns(summary: dict, rollouts: int) -> dict[str, float]:
     return row
 
 
-def check_compatible(payload: dict, obs_shape: tuple[int, ...], action_dim: int, path: Path) -> None:
-    """Refuse a checkpoint made for another observation or action shape, naming the mismatch."""
+def check_compatible(payload: dict, obs_shape: tuple[int, ...], action_dim: int, path: Path,
+                     resuming: bool = False) -> None:
+    """Refuse a checkpoint made for another observation or action shape, naming the mismatch and the fix."""
     saved_obs, saved_act = tuple(payload["obs_shape"]), int(payload["action_dim"])
     if saved_obs != tuple(obs_shape) or saved_act != action_dim:
+        fix = (f"It was not made by this run (task={payload['task']}): restore this run's own checkpoint or start a "
+               f"new run directory." if resuming else
+               f"Evaluate it on the task it was trained on (task={payload['task']}).")
         raise CheckpointError(f"checkpoint {path} was made for observations {saved_obs} and {saved_act}-d actions, "
-                              f"but this task has observations {tuple(obs_shape)} and {action_dim}-d actions. "
-                              f"Evaluate it on the task it was trained on (task={payload['task']}).")
+                              f"but this task has observations {tuple(obs_shape)} and {action_dim}-d actions. {fix}")
 
 
 def config_changes(checkpoint_yaml: str, run_yaml: str) -> list[str]:
@@ -221,7 +224,7 @@ class Trainer:
                 if name == CHECKPOINT:
                     print(f"warning: {e} Trying the previous checkpoint.", file=sys.stderr)
                 continue
-            check_compatible(payload, self.obs_shape, self.action_dim, path)
+            check_compatible(payload, self.obs_shape, self.action_dim, path, resuming=True)
             changed = config_changes(payload.get("config", "{}"), self.config_yaml)
             if changed:  # e.g. a checkpoint copied in from another run: the run's own config.yaml is followed
                 print(f"warning: {path} was saved under another config than {self.run_dir / 'config.yaml'} "

@@ -142,6 +142,16 @@ def test_resume_drops_episodes_stored_after_the_checkpoint(tmp_path, monkeypatch
     assert len(resumed.replay) == sum(int(r["episode_length"]) for r in train_rows)
 
 
+def test_a_checkpoint_of_another_shape_in_a_run_directory_is_refused_with_the_fix(tmp_path):
+    train(tmp_path / "a")
+    cfg, text = config(tmp_path / "b", "task.image_size=16")
+    shutil.copy(tmp_path / "a" / "checkpoint.pt", tmp_path / "b" / "checkpoint.pt")
+    before = (tmp_path / "b" / "checkpoint.pt").read_bytes()
+    with pytest.raises(CheckpointError, match="not made by this run .*start a new run directory"):
+        Trainer(cfg, tmp_path / "b", text)
+    assert (tmp_path / "b" / "checkpoint.pt").read_bytes() == before
+
+
 def test_episodes_evicted_before_a_crash_are_deleted_on_resume(tmp_path):
     """Eviction deletes files after the new one is saved; a crash in between must not leave them forever."""
     frame = np.zeros((3, 4, 4), np.uint8)
