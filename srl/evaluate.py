@@ -91,14 +91,13 @@ def run_meta_episodes(env: gym.Env, agent: DrQV2Agent, tasks: list[Task], rollou
             lengths.append(length)
     if frames:
         write_video(video_path, frames)
-    # Per rollout index k (lists of length N): the mean "return" (and "success" where the suite defines it) over tasks
-    # and repeats; "length" the mean rollout length; "never_solved" the tasks no rollout of any repeat succeeded on (a
-    # positive return where there is no success flag); "tasks" the count.
-    solved = successes.any((1, 2)) if has_success else (returns > 0).any((1, 2))
-    summary = {"tasks": len(tasks), "return": returns.mean((0, 1)).tolist(), "length": float(np.mean(lengths)),
-               "never_solved": int((~solved).sum())}
+    # Per rollout index k (lists of length N): the mean "return" over tasks and repeats; "length" the mean rollout
+    # length; "tasks" the count. Where the task defines success (not cheetah_vel, whose reward is a dense −|v − v*|):
+    # "success" per k as "return", and "never_solved", the tasks no rollout of any repeat succeeded on.
+    summary = {"tasks": len(tasks), "return": returns.mean((0, 1)).tolist(), "length": float(np.mean(lengths))}
     if has_success:
         summary["success"] = successes.mean((0, 1)).tolist()
+        summary["never_solved"] = int((~successes.any((1, 2))).sum())
     return summary
 
 

@@ -62,7 +62,8 @@ def meta_eval_columns(summary: dict, rollouts: int) -> dict[str, float]:
             row[f"{split}_return_r{k + 1}"] = summary[split]["return"][k]
             if "success" in summary[split]:
                 row[f"{split}_success_r{k + 1}"] = summary[split]["success"][k]
-        row[f"{split}_never_solved"] = summary[split]["never_solved"]
+        if "never_solved" in summary[split]:
+            row[f"{split}_never_solved"] = summary[split]["never_solved"]
     return row
 
 

@@ -373,6 +373,16 @@ def test_meta_evaluation_repeats_meta_episodes_and_forwards_the_policy_mode():
     # (0, 2): -0.1, then three steps on the goal (the wall keeps it there); (1, 1) is never reached: 4 × -0.1.
     np.testing.assert_allclose(summary["return"], [(2.9 - 0.4) / 2] * 2)
     assert summary["tasks"] == 2 and summary["never_solved"] == 1 and summary["success"] == [0.5, 0.5]
+    # Without a success flag (cheetah_vel's dense reward) no task counts as solved or not: neither key is reported.
+    import gymnasium as gym
+
+    class NoSuccess(gym.Wrapper):
+        def step(self, action):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            return obs, reward, terminated, truncated, {k: v for k, v in info.items() if k != "success"}
+
+    dense = run_meta_episodes(NoSuccess(env), agent, tasks, rollouts=2, step=0)
+    assert dense["return"] == pytest.approx(summary["return"]) and not {"success", "never_solved"} & set(dense)
 
 
 HEAD_RUNS = {"gru": ["belief=gru"], "rl2": ["belief=gru", "belief.decoder=false"], "set": ["belief=set"],

@@ -191,14 +191,16 @@ def test_reacher_goal_target_reward_and_hidden():
     env.reset(seed=0)
     assert physics.named.model.geom_pos["target", :2] == pytest.approx(finger)
     pose([0.7, -1.1])
-    assert env.step(np.zeros(2, np.float32))[1] == pytest.approx(2.0)  # 1 per sim step, action repeat 2
+    _, reward, _, _, info = env.step(np.zeros(2, np.float32))
+    assert reward == pytest.approx(2.0) and info["success"]  # 1 per sim step, action repeat 2; on the target
     for qpos in ([0.7, -0.9], [0.7, -0.5], [2.5, 1.0]):  # near, on the edge, far
         pose(qpos)
         _, reward, _, _, _ = env.step(np.zeros(2, np.float32))
         dist = np.linalg.norm(physics.named.data.geom_xpos["finger", :2] - np.asarray(finger))
         assert reward == pytest.approx(2 * rewards.tolerance(dist, (0, radii)), abs=1e-6)
     pose([2.5, 1.0])
-    assert env.step(np.zeros(2, np.float32))[1] == 0.0
+    _, reward, _, _, info = env.step(np.zeros(2, np.float32))
+    assert reward == 0.0 and info["success"] is False
     with pytest.raises(ValueError, match="target"):
         env.unwrapped.set_task({"angle": 1.0})
     env.close()

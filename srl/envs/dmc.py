@@ -109,7 +109,10 @@ class CheetahVelEnv(DMCEnv):
 
 class ReacherGoalEnv(DMCEnv):
     """`dmc/reacher_goal`: dm_control's reacher_easy with its target, hidden from the pixels, put at the task's (x, y)
-    at every reset instead of dm_control's random position (the arm's initial joint angles stay random)."""
+    at every reset instead of dm_control's random position (the arm's initial joint angles stay random). Success:
+    a step with the finger on the target (reward 1), which the meta-RL evaluation counts for never-solved tasks."""
+
+    defines_success = True
 
     def __init__(self, task: TaskConfig, render: RenderConfig, seed: int) -> None:
         # reacher_easy: target sphere size 0.05, so the sparse reward tolerance(finger-to-target distance,
@@ -143,6 +146,10 @@ class ReacherGoalEnv(DMCEnv):
     def _reset_sim(self, seed: int | None) -> None:
         self.target = self._next_target
         super()._reset_sim(seed)
+
+    def _sim_step(self, action: np.ndarray) -> tuple[float, bool, bool, float]:
+        reward, terminated, _, discount = super()._sim_step(action)
+        return reward, terminated, reward > 0.0, discount
 
 
 META_TASKS = {"cheetah_vel": CheetahVelEnv, "reacher_goal": ReacherGoalEnv}
