@@ -199,8 +199,8 @@ def test_a_duplicate_seed_counts_once(tmp_path):
     assert {r.path.name: r.status for r in runs}["b"] == "duplicate" and grids[task][-1] == 20_000
     np.testing.assert_allclose(sorted(final[task]["srl"]), [0.2, 0.3])
     md = compare([tmp_path], tmp_path / "out", reps=REPS)
-    assert f"| {again.name} | srl | {task} | 1 | 10000 | 10000 | duplicate | **excluded**: seed 1 again (kept: a) |" \
-        in md
+    assert f"| {again.name} | srl | {task} | 1 | 10000 | 10000 | duplicate | **excluded**: seed 1 again (kept: a; " \
+        f"it differs in task.num_train_frames) |" in md
     assert "**duplicate seeds [1]**" in md
 
 

@@ -31,7 +31,9 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
 def _runs_section(runs: Sequence[Run], base: str) -> str:
     def note(run: Run) -> str:
         if run.duplicate_of is not None:
-            return f"**excluded**: seed {run.seed} again (kept: {os.path.relpath(run.duplicate_of, base)})"
+            differs = run.differs_from_kept  # e.g. belief.name: another method, which --group-by would tell apart
+            shown = f"; it differs in {', '.join(differs[:4])}{' ...' if len(differs) > 4 else ''}" if differs else ""
+            return f"**excluded**: seed {run.seed} again (kept: {os.path.relpath(run.duplicate_of, base)}{shown})"
         return "" if run.included else "**excluded**: no eval rows"
 
     rows = [(os.path.relpath(r.path, base), r.method, r.task, r.seed, r.last_frame if r.last_frame is not None

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import os
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -37,6 +37,7 @@ class Run:
     settings: dict  # the flattened config.yaml without the keys that cannot change results (BOOKKEEPING)
     episode_frames: Optional[int] = None  # simulator steps per episode (DMC's maximum return)
     duplicate_of: Optional[Path] = None  # set when another run of the same task, method and seed is kept instead
+    differs_from_kept: list[str] = field(default_factory=list)  # duplicate: the settings it and the kept run differ in
 
     @property
     def last_frame(self) -> Optional[int]:
@@ -173,6 +174,8 @@ def _mark_duplicates(runs: list[Run]) -> None:
         for run in group:
             if run is not kept:
                 run.duplicate_of = kept.path
+                run.differs_from_kept = [k for k in sorted(set(run.settings) | set(kept.settings))
+                                         if repr(run.settings.get(k)) != repr(kept.settings.get(k))]
 
 
 def load_runs(paths: Sequence[Path | str], group_by: Sequence[str] = ("aux",)) -> list[Run]:
