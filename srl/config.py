@@ -206,7 +206,7 @@ class TrainConfig:
     compile: bool = False  # torch.compile the actor's and critics' MLPs (the encoder's convs stay eager)
     num_train_frames: Optional[int] = None  # None = the task's schedule
     eval_every_frames: int = 10_000
-    num_eval_episodes: int = 10
+    num_eval_episodes: int = 10  # 0: no evaluation (and no eval.csv, so srl.compare cannot score the run)
     checkpoint_every_frames: int = 10_000
     log_every_updates: int = 100
     save_video: bool = True

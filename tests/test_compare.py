@@ -96,13 +96,16 @@ def test_incomplete_run_sets_comparison_frame_and_crashed_run_is_excluded(tmp_pa
     short = write_run(tmp_path, task, "srl", 3, [0, 100, 250], planned=40_000)  # stopped at frame 20k
     header_only = write_run(tmp_path, task, "none", 3, [], frames=[], planned=40_000)
     no_csv = write_run(tmp_path, task, "none", 4, [], frames=[], planned=40_000, csv=False)
+    unevaluated = write_run(tmp_path, task, "none", 5, [], frames=[], planned=40_000, csv=False,
+                            extra="num_eval_episodes: 0\n")
     (tmp_path / "srl_s0_extra" / ".hydra").mkdir(parents=True)
     (tmp_path / "srl_s0_extra" / ".hydra" / "config.yaml").write_text("seed: 0\n")  # Hydra's copy: not a run
 
     runs, grids, final = scores_of([tmp_path])
     status = {r.path: r.status for r in runs}
-    assert len(runs) == 9
+    assert len(runs) == 10
     assert status[short] == "incomplete" and status[header_only] == status[no_csv] == "crashed"
+    assert status[unevaluated] == "not evaluated"
     assert list(status.values()).count("complete") == 6
     assert grids[task][-1] == 20_000
     np.testing.assert_allclose(sorted(final[task]["srl"]), [0.2, 0.2, 0.2, 0.25])

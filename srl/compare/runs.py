@@ -46,7 +46,7 @@ class Run:
     @property
     def status(self) -> str:
         if self.last_frame is None:
-            return "crashed"
+            return "not evaluated" if self.settings.get("num_eval_episodes") == 0 else "crashed"
         if self.duplicate_of is not None:
             return "duplicate"
         # The trainer evaluates once more when training ends, so a finished run's last eval is at >= planned.
