@@ -341,10 +341,15 @@ def main() -> None:
     args = parser.parse_args()
     device = _device(parser, args.device)
     episode_frames, seed_frames, e2e_precisions = None, 1000, args.precision.split(",")
-    if args.quick:
-        args.updates, args.warmup, args.env_steps = 4, 1, min(args.env_steps, 100)
-        # Short episodes: frames/s is logged once per episode. bf16 only, the recommended precision.
-        args.e2e_frames, episode_frames, seed_frames, e2e_precisions = 500, 250, 500, ["bf16"]
+    if args.quick:  # shorter everything, except what the command line set
+        default = lambda name: getattr(args, name) == parser.get_default(name)  # noqa: E731
+        args.updates = 4 if default("updates") else args.updates
+        args.warmup = 1 if default("warmup") else args.warmup
+        args.env_steps = min(args.env_steps, 100)
+        # Short episodes: frames/s is logged once per episode. One precision, bf16, unless --precision names them.
+        args.e2e_frames = 500 if default("e2e_frames") else args.e2e_frames
+        episode_frames, seed_frames = 250, 500
+        e2e_precisions = ["bf16"] if default("precision") else e2e_precisions
 
     from srl.envs.bench import env_fps
     from srl.envs.rendering import setup_gl

@@ -48,3 +48,14 @@ def test_cuda_without_a_cuda_build_fails_clearly(command):
                          text=True)
     assert out.returncode == 2
     assert "sees no CUDA device" in out.stderr and "--device cpu" in out.stderr
+
+
+def test_quick_keeps_what_the_command_line_sets():
+    """--quick shortens the defaults only: --e2e-frames 0 still skips the end-to-end run, --precision still holds."""
+    out = subprocess.run([sys.executable, "-m", "srl.bench", "--quick", "--env-steps", "0", "--e2e-frames", "0",
+                          "--aux", "none", "--precision", "fp32", "--batch", "2", "--updates", "1", "--warmup", "0"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rows = [line for line in out.stdout.splitlines() if line.startswith("| none |")]
+    assert len(rows) == 1 and "| fp32 | 2 |" in rows[0]
+    assert "end-to-end" not in out.stdout
