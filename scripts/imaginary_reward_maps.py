@@ -136,7 +136,7 @@ def plot(path: Path, real: np.ndarray, mixed: np.ndarray, goals: list[np.ndarray
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("--mixtures", type=int, default=300)
     parser.add_argument("--draws", type=int, default=64, help="dropout draws per map (0: dropout off)")

@@ -376,7 +376,7 @@ def run_harness(kills: int = 20, seed: int = 0, frames: int = 1200, workdir: Pat
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--kills", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frames", type=int, default=1200, help="frame budget of the run (enough for the kills)")

@@ -99,7 +99,7 @@ def probe(states: Tensor, size: int, steps: int, mixtures: int, beta: float, kl:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--state", default="coords", help="coords, onehot or a gridworld run directory")
     parser.add_argument("--decoder-state", choices=("coords", "onehot"),
                         help="what the decoder reads (default: --state)")

@@ -86,7 +86,7 @@ def sampled_table(scores: dict[str, list[float]], reps: int) -> str:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--first-seed", type=int, default=1, help="add seeds to an --out that has earlier ones")
     parser.add_argument("--frames", type=int, default=12000, help="training frames per run")

@@ -67,7 +67,7 @@ def replay_full(history: list[tuple[int, int]], capacity: int, episode_steps: in
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--minutes", type=float, default=60.0)
     parser.add_argument("--interval", type=float, default=30.0, help="seconds between RSS samples")
     parser.add_argument("--capacity", type=int, default=2000, help="replay capacity in transitions")
