@@ -13,5 +13,5 @@ defaults:
 tasks:
   pen: {episode_frames: 400}  # 200 agent steps (the paper)
   hammer: {episode_frames: 200}  # 100 agent steps (the paper)
-  door: {episode_frames: 400}  # gymnasium-robotics' 200-step limit, at action repeat 2
-  relocate: {episode_frames: 400}
+  door: {episode_frames: 400}  # 200 agent steps, as pen (gymnasium-robotics' own limit: 200 frames)
+  relocate: {episode_frames: 400}  # the same
