@@ -366,13 +366,17 @@ def test_meta_evaluation_repeats_meta_episodes_and_forwards_the_policy_mode():
     from srl.evaluate import run_meta_episodes
 
     env = GridWorld(3, episode_steps=4, image_size=16, step_penalty=0.1, terminate_on_goal=False)
-    tasks = [SimpleNamespace(params={"goal": (0, 2)}), SimpleNamespace(params={"goal": (1, 1)})]
+    tasks = [SimpleNamespace(id=0, params={"goal": (0, 2)}), SimpleNamespace(id=1, params={"goal": (1, 1)})]
     agent = RightMover()
     summary = run_meta_episodes(env, agent, tasks, rollouts=2, step=0, sample=True, repeats=3)
     assert agent.flags == [True] * (2 * 3 * 2 * 4)  # tasks × repeats × rollouts × steps
     # (0, 2): -0.1, then three steps on the goal (the wall keeps it there); (1, 1) is never reached: 4 × -0.1.
     np.testing.assert_allclose(summary["return"], [(2.9 - 0.4) / 2] * 2)
     assert summary["tasks"] == 2 and summary["never_solved"] == 1 and summary["success"] == [0.5, 0.5]
+    per_task = summary["per_task"]  # each task apart: (0, 2) solved in every rollout, (1, 1) never
+    assert [row["params"] for row in per_task] == [task.params for task in tasks]
+    np.testing.assert_allclose([row["return"] for row in per_task], [[2.9, 2.9], [-0.4, -0.4]])
+    assert [row["success"] for row in per_task] == [[1.0, 1.0], [0.0, 0.0]]
     # Without a success flag (cheetah_vel's dense reward) no task counts as solved or not: neither key is reported.
     import gymnasium as gym
 
