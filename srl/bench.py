@@ -342,7 +342,9 @@ def main() -> None:
     device = _device(parser, args.device)
     episode_frames, seed_frames, e2e_precisions = None, 1000, args.precision.split(",")
     if args.quick:  # shorter everything, except what the command line set
-        default = lambda name: getattr(args, name) == parser.get_default(name)  # noqa: E731
+        def default(name: str) -> bool:
+            return getattr(args, name) == parser.get_default(name)
+
         args.updates = 4 if default("updates") else args.updates
         args.warmup = 1 if default("warmup") else args.warmup
         args.env_steps = min(args.env_steps, 100)

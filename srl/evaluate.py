@@ -96,14 +96,12 @@ def run_meta_episodes(env: gym.Env, agent: DrQV2Agent, tasks: list[Task], rollou
     # "success" per k as "return", and "never_solved", the tasks no rollout of any repeat succeeded on. "per_task":
     # the same per task (id, params: e.g. ML10's env_name), the mean over its repeats.
     summary = {"tasks": len(tasks), "return": returns.mean((0, 1)).tolist(), "length": float(np.mean(lengths))}
-    per_task = [{"id": task.id, "params": task.params, "return": returns[i].mean(0).tolist()}
-                for i, task in enumerate(tasks)]
     if has_success:
         summary["success"] = successes.mean((0, 1)).tolist()
         summary["never_solved"] = int((~successes.any((1, 2))).sum())
-        for i, row in enumerate(per_task):
-            row["success"] = successes[i].mean(0).tolist()
-    summary["per_task"] = per_task
+    summary["per_task"] = [{"id": task.id, "params": task.params, "return": returns[i].mean(0).tolist(),
+                            **({"success": successes[i].mean(0).tolist()} if has_success else {})}
+                           for i, task in enumerate(tasks)]
     return summary
 
 
