@@ -22,5 +22,12 @@ viz_saliency: 6
 
 hydra:
   output_subdir: null
+  help:
+    template: |
+      python eval.py checkpoint=<run_dir>/checkpoint.pt [key=value ...]: evaluate a checkpoint (README.md,
+      Evaluation). It takes no config groups: the agent, loss, belief and task come from the checkpoint.
+
+      == Config ==
+      $CONFIG
   run:
     dir: .  # eval.json and videos go beside the checkpoint

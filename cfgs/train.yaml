@@ -1,5 +1,5 @@
-# python train.py [task=dmc/reacher_hard] [aux=srl|dbc|mico|simsr|none] [agent=drqv2|drm] [key=value ...]
-# meta-RL: python train.py task=gridworld/7 meta.rollouts=4 belief=gru|set|gmm [imagine=ldm|sdvt]
+# python train.py [task=dmc/reacher_hard] [aux=srl] [agent=drm] [key=value ...]; `--help` lists every group's options
+# meta-RL: python train.py task=gridworld/7 meta.rollouts=4 belief=gru [imagine=ldm]
 defaults:
   - train_schema
   - agent: drqv2
@@ -26,6 +26,20 @@ resume: null
 
 hydra:
   output_subdir: null  # config.yaml is written by srl after validation, never over an existing run
+  help:
+    template: |
+      python train.py [group=option ...] [key=value ...]: train an agent (README.md, Training).
+
+      == Configuration groups ==
+      Choose an option of agent, aux, belief, imagine or task (task=<suite>/<name>, e.g. task=dmc/walker_walk).
+      schema/* hold each option's dataclass schema and suites each suite's defaults: neither is an option.
+
+      $APP_CONFIG_GROUPS
+
+      == Config ==
+      Override any key (key=value, e.g. agent.batch_size=64); after a group option its own keys show here.
+
+      $CONFIG
   run:
     dir: ${run_dir:${resume},runs/${now:%Y.%m.%d}/${now:%H%M%S}_${slug:${task.name}}_${aux.name}_s${seed}}
   sweep:

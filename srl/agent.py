@@ -178,7 +178,7 @@ class DrQV2Agent:
             z_bar = z.detach()
             ctx = AuxContext(
                 z=z.float(), z_bar=z_bar.float(), obs=obs, action=action,
-                reward=seq_reward[:, :1] if seq_reward is not None else batch["reward"],
+                reward=seq_reward[:, :1] if seq_reward is not None else None,
                 seq_action=batch.get("seq_action"), seq_reward=seq_reward, seq_mask=batch.get("seq_mask"),
                 seq_next_obs=seq_next_obs if self.aux.seq_obs else None, encode=self._encode, dynamics=self.dynamics,
                 gamma=self.task.discount)

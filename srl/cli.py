@@ -98,6 +98,8 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[object, str]:
     if cfg.resume is not None and not stored.is_file():
         raise UserError(f"resume={cfg.resume}: no config.yaml there, so it is not an srl run directory.")
     text = stored.read_text() if stored.is_file() else composed
+    if not stored.is_file():
+        check_chosen_names(cfg)
     try:
         if cfg.resume is None and stored.is_file():
             # Both with their schema defaults filled in: a key added to srl since the run started is no change.
@@ -127,6 +129,21 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[object, str]:
         return config, text
     except (ValueError, OmegaConfBaseException) as e:
         raise UserError(str(e).strip()) from e
+
+
+def check_chosen_names(cfg: DictConfig) -> None:
+    """Refuse `aux.name=dbc` (and the like): it renames the chosen option, whose other keys stay, instead of
+    choosing another; only `aux=dbc` does that."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return
+    choices = HydraConfig.get().runtime.choices
+    for group in ("agent", "aux", "belief", "imagine", "task"):
+        name = cfg[group].name
+        if choices.get(group) not in (None, name):
+            raise UserError(f"{group}.name={name} renames {group}={choices[group]} (its other keys stay) but does not "
+                            f"choose another {group}: use {group}={name}.")
 
 
 def check_device(name: str) -> None:

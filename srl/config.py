@@ -326,6 +326,8 @@ def typed_config(text: str) -> DictConfig:
     for key, schema in (("agent", agent_schema), ("aux", aux_schema), ("task", TaskConfig), ("belief", belief_schema),
                         ("imagine", imagine_schema)):
         typed[key] = OmegaConf.structured(schema)
+    if "embed_dim" in raw.get("belief", {}) and "embed_dim" not in belief_schema.__dataclass_fields__:
+        del raw.belief["embed_dim"]  # runs from before it moved to the recurrent heads' schema carry it
     if "meta" in raw and "bamdp" not in raw.meta:  # runs from before meta.bamdp trained rollouts as episodes
         typed.meta.bamdp = False
     return OmegaConf.merge(typed, raw)

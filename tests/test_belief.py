@@ -8,7 +8,7 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
-from srl.belief import (IMAGINERS, REGISTRY, BeliefConfig, BeliefHead, GMMConfig, LDMConfig, RunningNorm,
+from srl.belief import (IMAGINERS, REGISTRY, BeliefConfig, BeliefHead, GMMConfig, GRUConfig, LDMConfig, RunningNorm,
                         Transitions, make_belief, make_imaginer)
 from srl.belief.gmm import kl_to_uniform, occupancy_coefficients
 from srl.belief.imagine import ImagineConfig
@@ -21,10 +21,13 @@ D, A = 6, 2
 CFG_DIR = Path(__file__).resolve().parents[1] / "cfgs"
 
 
+HEADS = [name for name, (_, head) in REGISTRY.items() if head is not None]  # a new head gets every contract test
+SMALL = {"gmm": {"n_subtasks": 4}}
+
+
 def heads(**overrides):
-    return {"gru": make_belief(BeliefConfig(name="gru", **overrides), D, A, "dmc"),
-            "set": make_belief(BeliefConfig(name="set", **overrides), D, A, "dmc"),
-            "gmm": make_belief(GMMConfig(n_subtasks=4, **overrides), D, A, "dmc")}
+    return {name: make_belief(REGISTRY[name][0](name=name, **SMALL.get(name, {}), **overrides), D, A, "dmc")
+            for name in HEADS}
 
 
 def transitions(B: int, L: int, dtype=torch.float32) -> Transitions:
@@ -87,7 +90,7 @@ def test_set_belief_with_an_empty_context_is_the_prior():
 
 # --- forward vs step, masks, loss ------------------------------------------------------------------------
 
-@pytest.mark.parametrize("name", ["gru", "set", "gmm"])
+@pytest.mark.parametrize("name", HEADS)
 def test_forward_equals_step_on_every_prefix_and_padding_holds_the_belief(name):
     torch.manual_seed(2)
     head = heads(dim=3)[name]
@@ -109,7 +112,7 @@ def test_forward_equals_step_on_every_prefix_and_padding_holds_the_belief(name):
     torch.testing.assert_close(head(noisy, mask)[0], mu)
 
 
-@pytest.mark.parametrize("name", ["gru", "set", "gmm"])
+@pytest.mark.parametrize("name", HEADS)
 @pytest.mark.parametrize("decoder", [True, False])
 def test_loss_is_finite_and_trains_head_and_decoder(name, decoder):
     torch.manual_seed(3)
@@ -126,7 +129,7 @@ def test_loss_is_finite_and_trains_head_and_decoder(name, decoder):
         assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.decoder.parameters())
 
 
-@pytest.mark.parametrize("name", ["gru", "set", "gmm"])
+@pytest.mark.parametrize("name", HEADS)
 def test_loss_from_given_states_equals_loss_from_the_sequence(name):
     # The learner passes the states it read the policy's beliefs from, so the head runs once per update.
     head = heads(n_prefixes=4)[name].eval()  # eval: gmm's running composition stays put between the two
@@ -234,7 +237,7 @@ def test_gmm_tracks_the_running_mean_composition_in_training_only():
 
 def test_decoder_drops_every_input_but_the_belief_even_in_eval_mode():
     torch.manual_seed(6)
-    head = make_belief(BeliefConfig(name="gru", dim=4, p_drop=0.7), D, A, "dmc")
+    head = make_belief(GRUConfig(dim=4, p_drop=0.7), D, A, "dmc")
     seen = {}
     head.decoder.transition_in.register_forward_hook(lambda m, inp, out: seen.update(t=inp[0]))
     head.decoder.belief_in.register_forward_hook(lambda m, inp, out: seen.update(b=inp[0]))
@@ -251,10 +254,10 @@ def test_decoder_drops_every_input_but_the_belief_even_in_eval_mode():
 
 
 def test_decoder_dropout_defaults_by_suite():
-    gridworld = make_belief(BeliefConfig(name="gru"), D, A, "gridworld")
+    gridworld = make_belief(GRUConfig(), D, A, "gridworld")
     assert gridworld.decoder.p_drop == 0.7
-    assert make_belief(BeliefConfig(name="gru"), D, A, "metaworld").decoder.p_drop == 0.5
-    assert make_belief(BeliefConfig(name="gru", p_drop=0.2), D, A, "gridworld").decoder.p_drop == 0.2
+    assert make_belief(GRUConfig(), D, A, "metaworld").decoder.p_drop == 0.5
+    assert make_belief(GRUConfig(p_drop=0.2), D, A, "gridworld").decoder.p_drop == 0.2
 
 
 # --- imaginary tasks -------------------------------------------------------------------------------------
@@ -381,7 +384,7 @@ def test_running_norm_matches_the_statistics_of_all_batches():
 
 def test_config_validation_and_unknown_names():
     with pytest.raises(ValueError, match="belief.p_drop"):
-        BeliefConfig(name="gru", p_drop=1.0)
+        GRUConfig(p_drop=1.0)
     with pytest.raises(ValueError, match="imagine.beta"):
         LDMConfig(beta=0.5)
     with pytest.raises(ValueError, match="unknown belief"):
@@ -424,3 +427,21 @@ def test_a_head_without_its_elbo_terms_is_refused_when_built():
 
     with pytest.raises(TypeError, match="elbo_terms"):
         NoElbo(BeliefConfig(), D, A, 0.5)
+
+
+class NoPrior(REGISTRY["gru"][1]):
+    def states(self, seq, mask):
+        return super().states(seq, mask)[:, 1:]  # L prefixes: the prior dropped
+
+
+class StepIgnoresMask(REGISTRY["gru"][1]):
+    def step(self, state, z, action, reward, z_next, mask=None):
+        return super().step(state, z, action, reward, z_next)
+
+
+@pytest.mark.parametrize("head_cls,message", [(NoPrior, r"forward\(\) gives mu \(2, 3, 5\).*\(2, 4, 5\)"),
+                                              (StepIgnoresMask, r"step\(\) after 3 transitions")])
+def test_a_head_breaking_its_contract_is_named_when_built(monkeypatch, head_cls, message):
+    monkeypatch.setitem(REGISTRY, "broken", (GRUConfig, head_cls))
+    with pytest.raises(ValueError, match=f"belief head {head_cls.__name__}: {message}"):
+        make_belief(GRUConfig(name="broken"), D, A, "dmc")

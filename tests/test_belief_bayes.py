@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from srl.belief import BeliefConfig, Transitions, make_belief
+from srl.belief import GRUConfig, Transitions, make_belief
 from srl.envs.gridworld import MOVES
 
 SIZE, N_ROLLOUTS, HORIZON = 3, 2, 6
@@ -79,7 +79,7 @@ def decoder_posterior(decoder, mu: torch.Tensor) -> torch.Tensor:
 def test_trained_gru_belief_approaches_the_bayes_posterior():
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    cfg = BeliefConfig(name="gru", dim=8, hidden_dim=64, embed_dim=16, kl_weight=0.0, n_prefixes=8)
+    cfg = GRUConfig(dim=8, hidden_dim=64, embed_dim=16, kl_weight=0.0, n_prefixes=8)
     head = make_belief(cfg, CELLS, len(STEPS), "gridworld")  # p_drop 0.7, the gridworld default
     task_head = nn.Sequential(nn.Linear(head.out_dim, 64), nn.ReLU(), nn.Linear(64, len(GOALS)))
     decoder = list(head.decoder.parameters())

@@ -175,6 +175,7 @@ def test_corrupt_checkpoint_is_refused_and_kept(trained_run, tmp_path):
     ("task=dmc/walker_wakl", "Did you mean: dmc/walker_walk"),
     ("precision=fp8", "precision"),
     ("belief=gru_schema", "Could not find 'belief/gru_schema'"),  # schemas are no options: it ran belief=none
+    ("aux.name=dbc", "use aux=dbc"),  # it renamed srl's config and failed on srl's keys
     ("task.reward_mode=shaped", "task.reward_mode"),
     ("task.image_size=7", "task.image_size=7 is invalid: it must be at least 15"),
     ("task=gym/CartPole-v1", "Discrete action space"),  # refused by the env, after validation: still clean
@@ -204,6 +205,14 @@ def test_run_from_an_older_srl_resumes_in_place(trained_run, tmp_path):
     changed = run("train.py", *TINY, "aux=srl", "num_train_frames=300", "eval_every_frames=150",
                   "checkpoint_every_frames=100", "compile=true", f"hydra.run.dir={run_dir}")
     assert changed.returncode == 2 and "compile: False (run) vs True (now)" in changed.stderr, changed.stderr
+
+
+def test_help_says_which_groups_are_options():
+    train = run("train.py", "aux=dbc", "--help").stdout
+    assert f"aux: {', '.join(sorted(LOSSES))}" in train and "schema/* hold each option's dataclass schema" in train
+    assert "\naux:\n  name: dbc\n" in train  # the chosen option's keys
+    evaluate = run("eval.py", "--help").stdout
+    assert "checkpoint: ???" in evaluate and "aux:" not in evaluate and "takes no config groups" in evaluate
 
 
 def test_eval_device_is_validated():

@@ -115,6 +115,16 @@ def test_runs_from_before_bamdp_keep_training_rollouts_as_episodes():
     assert typed_config(old.replace("meta: {rollouts: 3}\n", "")).meta.bamdp is True  # new runs: the default
 
 
+@pytest.mark.parametrize("head", ["none", "set"])
+def test_runs_from_before_embed_dim_was_the_recurrent_heads_own_still_load(head):
+    from srl.config import typed_config
+
+    old = (f"agent: {{name: drqv2}}\naux: {{name: none}}\ntask: {{name: gridworld/5}}\n"
+           f"belief: {{name: {head}, embed_dim: 16}}\n")
+    assert "embed_dim" not in typed_config(old).belief
+    assert typed_config(old.replace(f"{head}, embed", "gru, embed")).belief.embed_dim == 16
+
+
 def test_nstep_without_bamdp_never_crosses_a_meta_episode_or_rollout():
     replay = meta_replay(nstep=3)
     fill(replay, [(0, 0, [2, 2]), (1, 1, [3])])
@@ -189,7 +199,7 @@ def test_window_cuts_long_meta_episodes_and_keeps_indices_consistent():
 
 def tiny_learner(name: str = "gru", decoder: bool = True, imagine: str = "none") -> BeliefLearner:
     torch.manual_seed(0)
-    cfg = {"name": name, "dim": 3, "hidden_dim": 16, "embed_dim": 8, "decoder": decoder, "decoder_hidden": 16}
+    cfg = {"name": name, "dim": 3, "hidden_dim": 16, "decoder": decoder, "decoder_hidden": 16}
     return make_learner(cfg, {"name": imagine}, latent_dim=4, action_dim=2, suite="gridworld")
 
 
@@ -203,7 +213,7 @@ def torch_batch(replay: ReplayBuffer, seed: int = 0, num_meta: int = 3, batch: i
     return {k: torch.from_numpy(v) for k, v in replay.sample_meta(num_meta, batch, np.random.default_rng(seed)).items()}
 
 
-@pytest.mark.parametrize("name", ["gru", "set", "gmm"])
+@pytest.mark.parametrize("name", [name for name, (_, head) in BELIEF_HEADS.items() if head is not None])
 def test_beliefs_recomputed_at_sample_time_equal_the_running_belief(name):
     """What the agent acted on (step by step while collecting) is what the update sees (from the stored prefix)."""
     learner = tiny_learner(name)
@@ -389,17 +399,18 @@ def test_meta_evaluation_repeats_meta_episodes_and_forwards_the_policy_mode():
     assert dense["return"] == pytest.approx(summary["return"]) and not {"success", "never_solved"} & set(dense)
 
 
-HEAD_RUNS = {"gru": ["belief=gru"], "rl2": ["belief=gru", "belief.decoder=false"], "set": ["belief=set"],
+# Every registered head trains; these add the imaginers and the heads' other modes.
+HEAD_RUNS = {name: [f"belief={name}"] for name, (_, head) in BELIEF_HEADS.items() if head is not None} | {
+             "rl2": ["belief=gru", "belief.decoder=false"],
              "gmm": ["belief=gmm", "belief.n_subtasks=4"], "gru-ldm": ["belief=gru", "imagine=ldm"],
              "gmm-sdvt": ["belief=gmm", "belief.n_subtasks=4", "imagine=sdvt"],
              "drm-gru": ["agent=drm", "belief=gru", "agent.dormant_every=2"],
              "gru-ldm-state": ["belief=gru", "imagine=ldm", "imagine.collect=0.5", "belief.input=state"]}
 
 
-def test_every_registered_head_and_imaginer_has_a_training_run():
-    named = {arg.partition("=")[2] for run in HEAD_RUNS.values() for arg in run
-             if arg.startswith(("belief=", "imagine="))}
-    assert (set(BELIEF_HEADS) | set(IMAGINERS)) - {"none"} <= named, "add a run of the new entry to HEAD_RUNS"
+def test_every_registered_imaginer_has_a_training_run():
+    named = {arg.partition("=")[2] for run in HEAD_RUNS.values() for arg in run if arg.startswith("imagine=")}
+    assert set(IMAGINERS) - {"none"} <= named, "add a run of the new imaginer (with a head it suits) to HEAD_RUNS"
 
 
 @pytest.mark.parametrize("heads", HEAD_RUNS.values(), ids=HEAD_RUNS.keys())

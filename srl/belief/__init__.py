@@ -1,15 +1,15 @@
 """Meta-RL belief heads (config group `belief`) and imaginary tasks (group `imagine`), SPEC §6.
 
-Adding a head or an imaginer = one file + one cfgs yaml + one line in its registry here.
+Adding a head or an imaginer = one file + one cfgs yaml + one entry (and its import) in its registry here.
 """
 from __future__ import annotations
 
 from typing import Any
 
-from srl.belief.base import Belief, BeliefConfig, BeliefHead, Transitions
+from srl.belief.base import Belief, BeliefConfig, BeliefHead, Transitions, check_head
 from srl.belief.decoder import RewardDecoder
 from srl.belief.gmm import GMMBelief, GMMConfig
-from srl.belief.gru import GRUBelief
+from srl.belief.gru import GRUBelief, GRUConfig
 from srl.belief.imagine import ImagineConfig, Imaginer, imaginary_rewards
 from srl.belief.learner import BeliefLearner, PolicyContext
 from srl.belief.ldm import LDMConfig, LDMImaginer
@@ -21,7 +21,7 @@ from srl.config import group_config
 # None: the group's `none` entry builds nothing, so the agent runs without a belief / imaginary tasks.
 REGISTRY: dict[str, tuple[type[BeliefConfig], type[BeliefHead] | None]] = {
     "none": (BeliefConfig, None),
-    "gru": (BeliefConfig, GRUBelief),
+    "gru": (GRUConfig, GRUBelief),
     "set": (BeliefConfig, SetBelief),
     "gmm": (GMMConfig, GMMBelief),
 }
@@ -39,7 +39,9 @@ def make_belief(cfg: Any, latent_dim: int, action_dim: int, suite: str) -> Belie
     if head_cls is None:
         return None
     p_drop = cfg.p_drop if cfg.p_drop is not None else P_DROP.get(suite, 0.5)
-    return head_cls(cfg, latent_dim, action_dim, p_drop)
+    head = head_cls(cfg, latent_dim, action_dim, p_drop)
+    check_head(head, latent_dim, action_dim)
+    return head
 
 
 def make_imaginer(cfg: Any, head: BeliefHead | None) -> Imaginer | None:
@@ -48,7 +50,8 @@ def make_imaginer(cfg: Any, head: BeliefHead | None) -> Imaginer | None:
     if imaginer_cls is None:
         return None
     if head is None:
-        raise ValueError(f"imagine={cfg.name} needs a belief head: set belief=gru|set|gmm")
+        heads = "|".join(name for name, (_, head) in REGISTRY.items() if head is not None)
+        raise ValueError(f"imagine={cfg.name} needs a belief head: set belief={heads}")
     return imaginer_cls(cfg, head)
 
 
@@ -60,6 +63,6 @@ def make_learner(belief_cfg: Any, imagine_cfg: Any, latent_dim: int, action_dim:
     return BeliefLearner(head, imaginer) if head is not None else None
 
 
-__all__ = ["IMAGINERS", "REGISTRY", "Belief", "BeliefConfig", "BeliefHead", "BeliefLearner", "GMMConfig",
+__all__ = ["IMAGINERS", "REGISTRY", "Belief", "BeliefConfig", "BeliefHead", "BeliefLearner", "GMMConfig", "GRUConfig",
            "ImagineConfig", "Imaginer", "LDMConfig", "PolicyContext", "RewardDecoder", "RunningNorm", "Transitions",
            "imaginary_rewards", "make_belief", "make_imaginer", "make_learner"]

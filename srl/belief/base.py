@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any, Callable, Optional
+from typing import Callable, Optional
 
 import torch
 from torch import Tensor, nn
@@ -16,6 +16,7 @@ from srl.belief.decoder import RewardDecoder
 from srl.config import check_value
 
 Belief = tuple[Tensor, Tensor]  # (mu, logvar), each (..., d)
+HeadState = Tensor | tuple[Tensor, ...]  # a head's running state; each tensor has the meta-episodes first
 
 
 @dataclass
@@ -25,7 +26,6 @@ class BeliefConfig:
     name: str = "none"
     dim: int = 5  # d, belief latent dims
     hidden_dim: int = 64  # GRU state / factor MLP width
-    embed_dim: int = 16  # per-input embedding width of the recurrent heads
     decoder: bool = True  # false: no decoder, the critic loss trains the head (RL² for gru, PEARL for set)
     decoder_hidden: int = 64
     p_drop: Optional[float] = None  # decoder input dropout; None = 0.7 on gridworld, else 0.5
@@ -37,7 +37,7 @@ class BeliefConfig:
     input: str = "latent"
 
     def __post_init__(self) -> None:
-        for key in ("dim", "hidden_dim", "embed_dim", "decoder_hidden", "n_prefixes"):
+        for key in ("dim", "hidden_dim", "decoder_hidden", "n_prefixes"):
             check_value(getattr(self, key) > 0, f"belief.{key}", getattr(self, key), "a positive integer")
         check_value(self.p_drop is None or 0.0 <= self.p_drop < 1.0, "belief.p_drop", self.p_drop, "null or in [0, 1)")
         check_value(self.kl_weight >= 0, "belief.kl_weight", self.kl_weight, "zero or positive")
@@ -93,7 +93,7 @@ class BeliefHead(nn.Module, ABC):
 
     @property
     def out_dim(self) -> int:
-        """Width of policy_input(): (mu, logvar)."""
+        """Width of policy_input(): (mu, logvar); a head that overrides one overrides both."""
         return 2 * self.dim
 
     def policy_input(self, belief: Belief) -> Tensor:
@@ -102,20 +102,20 @@ class BeliefHead(nn.Module, ABC):
         return x.detach() if self.decoder is not None else x
 
     @abstractmethod
-    def init(self, batch: int, device: torch.device | str = "cpu") -> Any:
-        """The state of B fresh meta-episodes (reset only at a meta-episode boundary)."""
+    def init(self, batch: int, device: torch.device | str = "cpu") -> HeadState:
+        """The state of B fresh meta-episodes (reset only at a meta-episode boundary), in the weights' dtype."""
 
     @abstractmethod
-    def belief(self, state: Any) -> Belief:
+    def belief(self, state: HeadState) -> Belief:
         """The belief a state holds (of init(): the prior); elementwise over leading dims, as of states()."""
 
     @abstractmethod
-    def step(self, state: Any, z: Tensor, action: Tensor, reward: Tensor, z_next: Tensor,
-             mask: Tensor | None = None) -> tuple[Any, Belief]:
+    def step(self, state: HeadState, z: Tensor, action: Tensor, reward: Tensor, z_next: Tensor,
+             mask: Tensor | None = None) -> tuple[HeadState, Belief]:
         """One transition per row (z (B, D), action (B, A), reward (B, 1)); rows with mask 0 keep their state."""
 
     @abstractmethod
-    def states(self, seq: Transitions, mask: Tensor) -> Any:
+    def states(self, seq: Transitions, mask: Tensor) -> HeadState:
         """The state after every prefix: mask (B, L) -> states with leading dims (B, L+1), index 0 init()'s."""
 
     def forward(self, seq: Transitions, mask: Tensor) -> Belief:
@@ -123,10 +123,12 @@ class BeliefHead(nn.Module, ABC):
         return self.belief(self.states(seq, mask))
 
     @abstractmethod
-    def elbo_terms(self, states: Any, prefix: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
-        """Of states() at prefix indices (B, P): belief samples (B, P, d), regulariser (B, P), parts to log."""
+    def elbo_terms(self, states: HeadState, prefix: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        """states: all of states() (B, L+1, ·); prefix: indices (B, P) into them (`at_prefix` gathers). Returns belief
+        samples (B, P, d) for the decoder, the regulariser (B, P) and parts to log."""
 
-    def loss(self, seq: Transitions, mask: Tensor, states: Any = None) -> tuple[Tensor, dict[str, Tensor]]:
+    def loss(self, seq: Transitions, mask: Tensor,
+             states: HeadState | None = None) -> tuple[Tensor, dict[str, Tensor]]:
         """Scalar −ELBO: Σ_j (r̂(b_t, z_j, a_j, z_{j+1}) − r_j)² over the whole meta-episode + regulariser, averaged
         over n_prefixes uniform prefixes t ∈ 0..len per row (only the regulariser without a decoder)."""
         lengths = mask.sum(1, keepdim=True)  # (B, 1)
@@ -146,3 +148,31 @@ class BeliefHead(nn.Module, ABC):
             metrics["reward_rec"] = rec.mean()
         metrics["belief_loss"] = loss
         return loss, metrics
+
+
+def check_head(head: BeliefHead, latent_dim: int, action_dim: int) -> None:
+    """Run a head on a toy batch (2 meta-episodes of 3 steps, one padded) when it is built, so that a head breaking
+    the contract above is named before any frame is collected; deterministic inputs leave the RNG untouched."""
+    B, L, d = 2, 3, head.dim
+
+    def ramp(k: int) -> Tensor:
+        return torch.linspace(-1.0, 1.0, B * L * k).view(B, L, k)
+
+    seq, mask = Transitions(ramp(latent_dim), ramp(action_dim), ramp(1), ramp(latent_dim).flip(1)), torch.ones(B, L)
+    mask[1, -1] = 0
+    name = type(head).__name__
+    with torch.no_grad():
+        mu, logvar = head(seq, mask)
+        if not mu.shape == logvar.shape == (B, L + 1, d):
+            raise ValueError(f"belief head {name}: forward() gives mu {tuple(mu.shape)}, logvar {tuple(logvar.shape)}; "
+                             f"expected (B, L+1, d) = {(B, L + 1, d)}: states() holds L+1 prefixes, index 0 the prior")
+        state = head.init(B)
+        for t in range(L):
+            state, (step_mu, _) = head.step(state, seq.z[:, t], seq.action[:, t], seq.reward[:, t], seq.z_next[:, t],
+                                            mask[:, t])
+            if not torch.allclose(step_mu, mu[:, t + 1], rtol=1e-4, atol=1e-4):
+                raise ValueError(f"belief head {name}: step() after {t + 1} transitions does not give forward()'s "
+                                 f"belief at prefix {t + 1}; the two must agree (padded steps keep the belief)")
+        width = head.policy_input((mu, logvar)).shape[-1]
+        if width != head.out_dim:
+            raise ValueError(f"belief head {name}: policy_input() is {width} wide but out_dim says {head.out_dim}")

@@ -16,13 +16,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from srl.belief.base import Belief, BeliefConfig, Transitions, at_prefix, gaussian_kl, rsample
-from srl.belief.gru import RecurrentBelief
+from srl.belief.base import Belief, Transitions, at_prefix, gaussian_kl, rsample
+from srl.belief.gru import GRUConfig, RecurrentBelief
 from srl.config import check_value
 
 
 @dataclass
-class GMMConfig(BeliefConfig):
+class GMMConfig(GRUConfig):
     name: str = "gmm"
     n_subtasks: int = 10  # K; SDVT starts from K = number of training tasks
     gumbel_tau: float = 1.0

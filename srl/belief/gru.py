@@ -4,11 +4,26 @@ z_t is not an input: z_{t+1} of the previous step already carries it. Without a 
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor, nn
 
 from srl.belief.base import (Belief, BeliefConfig, BeliefHead, Transitions, at_prefix, gaussian_kl, hold_last,
                              rsample)
+from srl.config import check_value
+
+
+@dataclass
+class GRUConfig(BeliefConfig):
+    """Schema of the recurrent heads (gru, and gmm's base)."""
+
+    name: str = "gru"
+    embed_dim: int = 16  # per-input embedding width
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_value(self.embed_dim > 0, "belief.embed_dim", self.embed_dim, "a positive integer")
 
 
 class TransitionGRU(nn.Module):
@@ -45,7 +60,7 @@ class TransitionGRU(nn.Module):
 class RecurrentBelief(BeliefHead):
     """A belief read from the GRU summary h_t by `_belief(h)` (gru reads a Gaussian, gmm a mixture)."""
 
-    def __init__(self, cfg: BeliefConfig, latent_dim: int, action_dim: int, p_drop: float) -> None:
+    def __init__(self, cfg: GRUConfig, latent_dim: int, action_dim: int, p_drop: float) -> None:
         super().__init__(cfg, latent_dim, action_dim, p_drop)
         self.rnn = TransitionGRU(latent_dim, action_dim, cfg.embed_dim, cfg.hidden_dim)
 
@@ -70,7 +85,7 @@ class RecurrentBelief(BeliefHead):
 class GRUBelief(RecurrentBelief):
     """VariBAD's recurrent encoder: a Gaussian belief read from the GRU state."""
 
-    def __init__(self, cfg: BeliefConfig, latent_dim: int, action_dim: int, p_drop: float) -> None:
+    def __init__(self, cfg: GRUConfig, latent_dim: int, action_dim: int, p_drop: float) -> None:
         super().__init__(cfg, latent_dim, action_dim, p_drop)
         self.head = nn.Linear(cfg.hidden_dim, 2 * cfg.dim)
 

@@ -1,4 +1,5 @@
-"""Representation losses, config group `aux`: adding one = one file + one cfgs/aux yaml + one line here."""
+"""Representation losses, config group `aux`: adding one = one file + one cfgs/aux yaml + one REGISTRY entry here
+(and its import)."""
 from __future__ import annotations
 
 from typing import Any

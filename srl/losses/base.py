@@ -32,12 +32,15 @@ class AuxContext:
     z_bar: Tensor  # (B, D) sg(z); losses with an EMA target compute their own from obs
     obs: Tensor  # (B, 3k, H, W) uint8 augmented obs_t, the input of z
     action: Tensor  # (B, A) a_t
-    reward: Tensor  # (B, 1) one-step r_t (seq_reward[:, :1] whenever the loss asks for a sequence)
+    # The sequences are None unless the loss asks for them (seq_len, seq_obs); so is reward, as the batch's own
+    # reward is the critic's n-step sum.
+    reward: Tensor | None  # (B, 1) one-step r_t = seq_reward[:, :1]
     seq_action: Tensor | None  # (B, T, A) a_t .. a_{t+T-1}
     seq_reward: Tensor | None  # (B, T)
     seq_mask: Tensor | None  # (B, T) 1 where step t+i is inside the episode
     seq_next_obs: Tensor | None  # (B, T', 3k, H, W) uint8 augmented obs_{t+1} .. obs_{t+T'}
     encode: Callable[[Tensor], Tensor]  # uint8 (N, 3k, H, W) -> (N, D) online latent, without grad
+    # Set when uses_dynamics; a loss's gradient through it reaches z only: the model learns from its own NLL.
     dynamics: LatentDynamics | None
     gamma: float
 

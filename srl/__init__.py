@@ -1,0 +1,1 @@
+"""srl: visual, sparse-reward RL: a DrQ-v2 pixel agent with pluggable representation losses and meta-RL beliefs."""
