@@ -6,6 +6,7 @@ import os
 import pickle
 import random
 import re
+import warnings
 import zipfile
 from pathlib import Path
 from typing import BinaryIO, Callable
@@ -42,7 +43,16 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 def save_checkpoint(path: Path, payload: dict) -> None:
     """The payload, with the format version, written atomically."""
-    atomic_write(path, lambda f: torch.save({"format_version": FORMAT_VERSION, **payload}, f))
+    def write(f: BinaryIO) -> None:
+        try:
+            torch.save({"format_version": FORMAT_VERSION, **payload}, f)
+        except RuntimeError as e:
+            # A full disk's OSError is replaced by the zip writer's own error as it closes: raise what happened.
+            if isinstance(e.__context__, OSError):
+                raise e.__context__ from None
+            raise
+
+    atomic_write(path, write)
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -54,14 +64,22 @@ def load_checkpoint(path: Path) -> dict:
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist.")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # a pickle protocol torch does not expect: refused below all the same
+            warnings.simplefilter("ignore", UserWarning)
+            payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        # torch's message is long and colours its advice; the refused global is what names the problem.
+        # torch's message is long, colours its advice and suggests weights_only=False; the refused global, if any,
+        # is what names the problem.
         lines = [re.sub(r"\x1b\[[0-9;]*m", "", line).strip() for line in str(e).splitlines()]
-        detail = next((line for line in lines if "GLOBAL" in line), lines[0] if lines else "").split(". Please")[0]
+        refused = next((line for line in lines if "GLOBAL" in line), None)
+        if refused is None:
+            why = next((line for line in lines if line.startswith("Unsupported")), "not a pickle torch reads")
+            raise CheckpointError(f"checkpoint {path} is corrupt, truncated or not a checkpoint ({why}). Use an "
+                                  f"earlier checkpoint or start a new run directory.") from e
         raise CheckpointError(
             f"checkpoint {path} holds objects other than plain tensors and containers, so it was refused "
-            f"(loading it could execute code). Only load checkpoints written by srl. Details: {detail}") from e
+            f"(loading it could execute code). Only load checkpoints written by srl. Details: "
+            f"{refused.split('. Please')[0]}") from e
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, KeyError, ValueError) as e:
         raise CheckpointError(f"checkpoint {path} is corrupt, truncated or not a checkpoint ({e}). Use an earlier "
                               f"checkpoint or start a new run directory.") from e

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
@@ -45,16 +46,40 @@ def prepare_hydra(argv: list[str]) -> None:
 
 
 def _check_resume(args: list[str]) -> None:
-    """resume= names a run directory and comes alone: the run continues with its own config.yaml."""
+    """resume= names a run directory and continues it with its own config.yaml; only RESUME_OVERRIDES may change."""
+    from srl.config import RESUME_OVERRIDES
+
     resume = [a.partition("=")[2] for a in args if a.partition("=")[0] == "resume"]
     if not resume or resume[0] in ("", "null"):
         return
     if Path(resume[0]).is_file():
         fail(f"resume={resume[0]} is a file: resume takes the run directory, resume={Path(resume[0]).parent}.")
-    ignored = [a for a in args if "=" in a and a.partition("=")[0] != "resume" and not a.startswith("hydra.")]
+    if any(a.partition("=")[0] == "hydra.run.dir" for a in args):
+        fail(f"resume={resume[0]} continues the run in that directory: drop hydra.run.dir.")
+    ignored = [a for a in args if "=" in a and a.partition("=")[0] not in ("resume", *RESUME_OVERRIDES)
+               and not a.startswith("hydra.")]
     if ignored:
         fail(f"resume={resume[0]} continues that run with its own config.yaml, so {' '.join(ignored)} would be "
-             f"ignored. Drop them to resume, or start a new run with them.")
+             f"ignored. Drop them to resume (only {'= and '.join(RESUME_OVERRIDES)}= may change), or start a new run "
+             f"with them.")
+
+
+def _with_resume_overrides(text: str, cfg: DictConfig) -> str:
+    """The stored config YAML with the RESUME_OVERRIDES given beside resume= (unchanged text without any)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from srl.config import RESUME_OVERRIDES, typed_config
+
+    if not HydraConfig.initialized():
+        return text
+    given = [key for key in RESUME_OVERRIDES if key in {o.partition("=")[0] for o in HydraConfig.get().overrides.task}]
+    if not given:
+        return text
+    stored = typed_config(text)  # validates (a hand-edited file may not even parse); the text is kept as it is
+    changes = {key: cfg[key] for key in given if stored[key] != cfg[key]}
+    if not changes:
+        return text
+    return OmegaConf.to_yaml(OmegaConf.merge(OmegaConf.create(text), changes))
 
 
 def _task_choices(args: list[str]) -> list[str]:
@@ -101,6 +126,8 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[object, str]:
     if not stored.is_file():
         check_chosen_names(cfg)
     try:
+        if cfg.resume is not None:
+            text = _with_resume_overrides(text, cfg)
         if cfg.resume is None and stored.is_file():
             # Both with their schema defaults filled in: a key added to srl since the run started is no change.
             old = OmegaConf.to_container(typed_config(text))
@@ -109,7 +136,8 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[object, str]:
             changed = _diff(old, new)
             if changed:
                 raise UserError(f"{run_dir} already holds a run with a different config ({'; '.join(changed)}). "
-                                f"Choose a new run directory, or resume it unchanged with resume={run_dir}.")
+                                f"Choose a new run directory, or resume it unchanged with resume={run_dir} (which "
+                                f"may also set device= and num_train_frames=).")
         config = config_from_yaml(text)
         check_device(config.device)
         if config.is_meta:
@@ -128,7 +156,8 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[object, str]:
                                      f"(suites with one: {', '.join(STATE_SUITES)}); use belief.input=latent")
         return config, text
     except (ValueError, OmegaConfBaseException) as e:
-        raise UserError(str(e).strip()) from e
+        source = f"{stored}: " if stored.is_file() else ""
+        raise UserError(source + str(e).strip()) from e
 
 
 def check_chosen_names(cfg: DictConfig) -> None:
@@ -150,10 +179,34 @@ def check_device(name: str) -> None:
     """Refuse a CUDA device this torch cannot use, before anything runs."""
     import torch
 
-    if name.startswith("cuda") and not torch.cuda.is_available():
+    if name == "auto":
+        return
+    try:
+        device = torch.device(name)
+    except RuntimeError as e:
+        raise ValueError(f"device={name} is not a device torch knows: use auto, cpu, cuda or cuda:N.") from e
+    if device.type == "cuda" and not torch.cuda.is_available():
         why = "this torch is a CPU build" if torch.version.cuda is None else "no CUDA device is visible"
         raise ValueError(f"device={name}, but {why} (torch {torch.__version__}). Use device=auto or cpu, or install "
                          f"a CUDA build of torch on a machine with a GPU.")
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        raise ValueError(f"device={name}, but only {torch.cuda.device_count()} CUDA device(s) are visible: use "
+                         f"cuda:0 to cuda:{torch.cuda.device_count() - 1}, or device=cuda.")
+
+
+def lock_run_dir(run_dir: Path) -> int:
+    """Hold an exclusive lock on the run directory for this process: a second trainer there (a double launch, a
+    requeue while the job still runs) would interleave its logs, replay and checkpoints with this one's."""
+    import fcntl
+
+    fd = os.open(run_dir, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise UserError(f"another train.py is running in {run_dir} (it holds the directory's lock). Wait for it to "
+                        f"end or stop it, then resume with resume={run_dir}.") from None
+    return fd
 
 
 def train(cfg: DictConfig, run_dir: Path) -> None:
@@ -165,19 +218,30 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
     from srl.trainer import EnvironmentFault, Trainer  # mujoco is imported later, by the suite modules
 
     existed = (run_dir / "config.yaml").exists()
-    trainer = None
+    trainer = lock = None
     try:
         config, text = resolve_run(cfg, run_dir)
+        lock = lock_run_dir(run_dir)
         if needs_gl(config.task.suite):
             setup_gl(config.render.backend)
         if not existed:
             atomic_write_text(run_dir / "config.yaml", text)
+        elif text != (run_dir / "config.yaml").read_text():  # resume= with device= or num_train_frames=
+            atomic_write_text(run_dir / "config.yaml", text)
+            print(f"note: {run_dir / 'config.yaml'} now records the device and num_train_frames given with resume=.",
+                  file=sys.stderr)
         try:
             trainer = Trainer(config, run_dir, text)
-        except ValueError as e:  # settings the envs or networks refuse (e.g. a discrete action space)
-            if not existed:
-                (run_dir / "config.yaml").unlink()
-            raise UserError(str(e).strip()) from e
+        except BaseException as e:
+            if not existed:  # a rerun with the fix must not meet a config.yaml that nothing ran under
+                (run_dir / "config.yaml").unlink(missing_ok=True)
+            if isinstance(e, ValueError):  # settings the envs or networks refuse (e.g. a discrete action space)
+                raise UserError(str(e).strip()) from e
+            if isinstance(e, MemoryError):
+                capacity = config.replay.capacity
+                raise UserError(f"out of memory building the run ({e}). The replay holds replay.capacity="
+                                f"{capacity} transitions of frames in memory: lower replay.capacity.") from e
+            raise
         trainer.train()
     except (UserError, CheckpointError, RenderBackendError) as e:
         if not existed and run_dir.is_dir() and not any(run_dir.iterdir()):
@@ -188,6 +252,8 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
              f"unfinished episode is dropped): continue with resume={run_dir}.", code=128 + e.signum)
     except KeyboardInterrupt:
         done = f"at frame {trainer.frame}" if trainer is not None else "before training started"
+        if not (run_dir / "checkpoint.pt").exists():
+            fail(f"interrupted {done}, before the first checkpoint: rerun the command to start again.", code=130)
         fail(f"interrupted {done}. The last checkpoint in {run_dir} is intact: continue with resume={run_dir}.",
              code=130)
     except (NonFiniteError, EnvironmentFault) as e:
@@ -196,6 +262,9 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
         fail(f"could not write to {run_dir} ({e}). The run stopped; its last checkpoint "
              f"({run_dir / 'checkpoint.pt'}) was written atomically and is intact. Free space or fix the "
              f"directory, then resume with resume={run_dir}.", code=1)
+    finally:
+        if lock is not None:
+            os.close(lock)
 
 
 def evaluate(cfg: DictConfig) -> dict:
@@ -213,6 +282,13 @@ def evaluate(cfg: DictConfig) -> dict:
         fail(str(e).strip())
     path = Path(cfg.checkpoint)
     out = Path(cfg.out) if cfg.out is not None else path.parent / "eval.json"
+    # Before any episode runs, so that no evaluation is lost to where its results go (a missing checkpoint's own
+    # directory is load_checkpoint's to report).
+    if (cfg.out is not None or path.parent.is_dir()) and (out.is_dir() or not out.parent.is_dir()):
+        fail(f"out={out} is a directory or in one that does not exist: pass out=<existing dir>/<name>.json.")
+    if out.parent.is_dir() and not os.access(out.parent, os.W_OK):
+        fail(f"{out.parent} is not writable, so the summary{' and video' if cfg.video else ''} could not be saved "
+             f"there: pass out=<writable dir>/<name>.json.")
     try:
         payload = load_checkpoint(path)
         train_cfg = config_from_yaml(payload["config"])
@@ -256,8 +332,12 @@ def evaluate(cfg: DictConfig) -> dict:
                       {"checkpoint": str(path), "task": task.name, "frame": payload["frame"]})
             summary["viz"] = str(path.parent / "viz")
         env.close()
-    except (CheckpointError, ValueError, KeyError, RenderBackendError) as e:
+    except KeyError as e:  # a payload key: the registries' lookups raise ValueErrors that name the config
+        fail(f"checkpoint {path} has no {e} entry: it was not written by srl, or it is damaged.")
+    except (CheckpointError, ValueError, RenderBackendError) as e:
         fail(str(e))
+    except OSError as e:  # e.g. the disk filled while the video was written
+        fail(f"evaluation stopped: {e}. Files written before it are intact.", code=1)
     summary = {"checkpoint": str(path), "task": train_cfg.task.name, "frame": payload["frame"], "policy": cfg.policy,
                "seed": cfg.seed, **summary}
     text = json.dumps(summary, indent=2)

@@ -6,6 +6,8 @@ from typing import Any, Optional
 
 from omegaconf import MISSING, DictConfig
 
+SEED_LIMIT = 2**31  # Gymnasium takes seeds below 2**32; the eval env and the tasks add offsets to the run's seed
+
 
 def check_value(ok: bool, key: str, value: Any, want: str) -> None:
     """Refuse a config value: 'config value key=value is invalid: it must be <want>.' unless ok."""
@@ -37,6 +39,8 @@ class TaskConfig:
                "one of easy, medium, hard")
         for key in ("action_repeat", "frame_stack", "episode_frames", "num_train_frames", "stddev_duration"):
             check_value(getattr(self, key) > 0, f"task.{key}", getattr(self, key), "a positive integer")
+        check_value(self.action_repeat <= self.episode_frames, "task.action_repeat", self.action_repeat,
+               f"at most task.episode_frames ({self.episode_frames}), so that an episode has a step")
         check_value(self.image_size >= 15, "task.image_size", self.image_size,
                "at least 15 (the encoder's four 3×3 convolutions need it)")
         check_value(0.0 < self.discount <= 1.0, "task.discount", self.discount, "in (0, 1]")
@@ -225,6 +229,7 @@ class TrainConfig:
         # DrM's dormant-ratio forward hooks come and go every few updates: each would recompile the networks.
         check_value(not self.compile or getattr(self.agent, "name", "") != "drm", "compile", self.compile,
                "false with agent=drm (its dormant-ratio hooks would recompile the networks)")
+        check_value(0 <= self.seed < SEED_LIMIT, "seed", self.seed, f"in [0, {SEED_LIMIT})")
         for key in ("eval_every_frames", "checkpoint_every_frames", "log_every_updates"):
             check_value(getattr(self, key) > 0, key, getattr(self, key), "a positive integer")
         check_value(self.num_eval_episodes >= 0, "num_eval_episodes", self.num_eval_episodes, "zero or positive")
@@ -257,6 +262,7 @@ class TrainConfig:
 
 
 AGENT_SCHEMAS: dict[str, type] = {"drqv2": AgentConfig, "drm": DrMConfig}
+RESUME_OVERRIDES = ("device", "num_train_frames")  # what `resume=` may change: where the run goes on, how long
 
 
 def register_configs(extra_tasks: tuple[str, ...] = ()) -> None:
@@ -315,12 +321,27 @@ def typed_config(text: str) -> DictConfig:
 
     from srl import belief, losses
 
-    raw = OmegaConf.create(text)
-    agent_schema = AGENT_SCHEMAS[raw.agent.name]
-    aux_schema = losses.REGISTRY[raw.aux.name][0]
+    import yaml
+
+    try:
+        raw = OmegaConf.create(text)
+    except yaml.YAMLError as e:
+        raise ValueError(f"the config is not valid YAML ({' '.join(str(e).split())})") from e
+    if not isinstance(raw, DictConfig):
+        raise ValueError("the config is not a YAML mapping of settings")
+
+    def schema(group: str, registry: dict, default: str | None = None) -> type:
+        name = raw.get(group, {}).get("name", default) if default else raw[group].name
+        if name not in registry:
+            raise ValueError(f"the config's {group}.name={name!r} is unknown: {group} is one of "
+                             f"{', '.join(registry)}.")
+        return registry[name]
+
+    agent_schema = schema("agent", AGENT_SCHEMAS)
+    aux_schema = schema("aux", losses.REGISTRY)[0]
     # Runs from before meta-RL carry no belief/imagine groups: they are `none`.
-    belief_schema = belief.REGISTRY[raw.get("belief", {}).get("name", "none")][0]
-    imagine_schema = belief.IMAGINERS[raw.get("imagine", {}).get("name", "none")][0]
+    belief_schema = schema("belief", belief.REGISTRY, "none")[0]
+    imagine_schema = schema("imagine", belief.IMAGINERS, "none")[0]
     # From the classes, not instances: building a TrainConfig would validate the schemas' defaults together.
     typed = OmegaConf.structured(TrainConfig)
     for key, schema in (("agent", agent_schema), ("aux", aux_schema), ("task", TaskConfig), ("belief", belief_schema),
@@ -355,6 +376,7 @@ class EvalConfig:
         check_value(self.device == "auto" or self.device.split(":")[0] in ("cpu", "cuda"), "device", self.device,
                "auto, cpu or cuda[:N]")
         check_value(self.episodes > 0, "episodes", self.episodes, "a positive integer")
+        check_value(0 <= self.seed < SEED_LIMIT, "seed", self.seed, f"in [0, {SEED_LIMIT})")
         check_value(self.meta_tasks >= 0, "meta_tasks", self.meta_tasks, "zero or positive")
         check_value(self.meta_repeats > 0, "meta_repeats", self.meta_repeats, "a positive integer")
         check_value(self.policy in ("mean", "sample"), "policy", self.policy, "mean or sample")

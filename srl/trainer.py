@@ -1,6 +1,7 @@
 """The training loop: act, store, update, evaluate, log, checkpoint. The only module that knows all the others."""
 from __future__ import annotations
 
+import csv
 import random
 import sys
 import time
@@ -18,7 +19,7 @@ from srl.agent import DrQV2Agent, NonFiniteError, keep_freed_memory, resolve_dev
 from srl.belief.imagine import IMAGINARY_TASK, ImaginaryTask
 from srl.belief.learner import RunningBelief, env_state
 from srl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from srl.config import TrainConfig
+from srl.config import RESUME_OVERRIDES, TrainConfig
 from srl.drm import DrMAgent
 from srl.envs import make_env
 from srl.evaluate import run_episodes, run_meta_splits
@@ -167,6 +168,8 @@ class Trainer:
         self.obs_shape = self.env.observation_space.shape
         self.action_dim = self.env.action_space.shape[0]
         checkpoint = self._latest_checkpoint()
+        if checkpoint is None:
+            self._refuse_lost_checkpoints()
         state_dim = belief_state_dim(cfg, self.env)
         self.agent = make_agent(cfg, self.obs_shape, self.action_dim, state_dim)
         self.replay = ReplayBuffer(cfg.replay.capacity, (3, *self.obs_shape[1:]),
@@ -226,7 +229,8 @@ class Trainer:
                     print(f"warning: {e} Trying the previous checkpoint.", file=sys.stderr)
                 continue
             check_compatible(payload, self.obs_shape, self.action_dim, path, resuming=True)
-            changed = config_changes(payload.get("config", "{}"), self.config_yaml)
+            changed = [change for change in config_changes(payload.get("config", "{}"), self.config_yaml)
+                       if change.partition(":")[0] not in RESUME_OVERRIDES]
             if changed:  # e.g. a checkpoint copied in from another run: the run's own config.yaml is followed
                 print(f"warning: {path} was saved under another config than {self.run_dir / 'config.yaml'} "
                       f"({'; '.join(changed[:6])}); resuming with config.yaml.", file=sys.stderr)
@@ -236,6 +240,23 @@ class Trainer:
             raise CheckpointError(f"no usable checkpoint in {self.run_dir}: {' '.join(problems)} Nothing was "
                                   f"overwritten; start a new run directory or restore a checkpoint.")
         return None
+
+    def _refuse_lost_checkpoints(self) -> None:
+        """A run with no checkpoint restarts from frame 0, dropping its logs and replay: refuse that when train.csv
+        shows a checkpoint was saved (they were moved or deleted), as restarting would lose the run."""
+        log = self.run_dir / "train.csv"
+        if not log.is_file():
+            return
+        with open(log, newline="") as f:
+            frames = [int(float(row["frame"])) for row in csv.DictReader(f)]
+        repeat = self.cfg.task.action_repeat
+        first_save = min(max(self.cfg.checkpoint_every_frames // repeat, 1) * repeat, self.cfg.frames)
+        # The first save follows the (meta-)episode that ends at or after first_save, before the next one starts.
+        if sum(frame >= first_save for frame in frames) > max(self.cfg.meta.rollouts, 1):
+            raise CheckpointError(
+                f"{self.run_dir} holds no {CHECKPOINT} or {PREVIOUS_CHECKPOINT}, but its train.csv runs to frame "
+                f"{max(frames)}, past the checkpoint saved at frame {first_save} or soon after: they were moved or "
+                f"deleted. Restore them to resume, or start a new run directory; nothing was deleted.")
 
     def _resume(self, payload: dict) -> None:
         load_agent_state(self.agent, payload, self.config_yaml, Path(payload["path"]))
@@ -250,6 +271,10 @@ class Trainer:
             if "replay_next_index" in payload:
                 self.replay.delete_episodes_from(payload["replay_next_index"])
             self.replay.load()
+            if payload.get("replay_next_index", 0) > 0 and self.replay.num_episodes == 0:
+                print(f"warning: {self.replay.save_dir} holds none of the episodes the checkpoint's replay had, so "
+                      f"updates go on from an empty buffer, which changes the experiment. Restore replay/ to "
+                      f"continue as the run was.", file=sys.stderr)
             # Episodes evicted just before a crash could delete them no longer fit; without this they would stay on
             # disk forever, outside the buffer.
             self.replay.delete_files_older_than_loaded()

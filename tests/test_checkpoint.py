@@ -1,3 +1,5 @@
+import errno
+import io
 import random
 import subprocess
 import sys
@@ -45,20 +47,31 @@ def test_a_text_file_or_a_run_directory_is_named_as_such(tmp_path):
         load_checkpoint(tmp_path)
 
 
-def test_failed_write_keeps_previous_file(tmp_path, monkeypatch):
+def test_a_full_disk_raises_its_oserror_and_keeps_the_previous_file(tmp_path, monkeypatch):
     path = tmp_path / "ckpt.pt"
     save_checkpoint(path, {"step": 1})
 
-    def broken_save(obj, f):
-        f.write(b"partial")
-        raise OSError(28, "No space left on device")
+    class FillsUp(io.FileIO):  # a disk with 4 KB left
+        def write(self, data):
+            if self.tell() + len(data) > 4096:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return super().write(data)
 
-    monkeypatch.setattr(torch, "save", broken_save)
-    with pytest.raises(OSError):
-        save_checkpoint(path, {"step": 2})
+    # torch's zip writer replaces the OSError with its own RuntimeError as it closes; the OSError is what happened.
+    monkeypatch.setattr("srl.checkpoint.open", FillsUp, raising=False)
+    with pytest.raises(OSError, match="No space left on device"):
+        save_checkpoint(path, {"step": 2, "weights": torch.zeros(10_000)})
     monkeypatch.undo()
     assert load_checkpoint(path)["step"] == 1
     assert [p.name for p in tmp_path.iterdir()] == ["ckpt.pt"]
+
+
+def test_random_bytes_are_corrupt_and_never_invite_an_unsafe_load(tmp_path):
+    path = tmp_path / "noise.pt"
+    path.write_bytes(np.random.default_rng(0).bytes(100_000))
+    with pytest.raises(CheckpointError, match="corrupt, truncated or not a checkpoint") as error:
+        load_checkpoint(path)
+    assert "weights_only" not in str(error.value)
 
 
 PAYLOAD = """

@@ -176,6 +176,9 @@ def test_corrupt_checkpoint_is_refused_and_kept(trained_run, tmp_path):
     ("precision=fp8", "precision"),
     ("belief=gru_schema", "Could not find 'belief/gru_schema'"),  # schemas are no options: it ran belief=none
     ("aux.name=dbc", "use aux=dbc"),  # it renamed srl's config and failed on srl's keys
+    ("seed=-1", "seed=-1 is invalid"),
+    ("task.action_repeat=30", "task.action_repeat=30 is invalid: it must be at most task.episode_frames (20)"),
+    ("device=cpu:x", "device=cpu:x is not a device torch knows"),
     ("task.reward_mode=shaped", "task.reward_mode"),
     ("task.image_size=7", "task.image_size=7 is invalid: it must be at least 15"),
     ("task=gym/CartPole-v1", "Discrete action space"),  # refused by the env, after validation: still clean
@@ -226,10 +229,68 @@ def test_resume_takes_the_run_directory_and_no_other_overrides(trained_run):
     before = sorted(p.name for p in trained_run.iterdir())
     file = run("train.py", f"resume={trained_run / 'checkpoint.pt'}", timeout=120)
     assert file.returncode == 2 and f"resume takes the run directory, resume={trained_run}." in file.stderr
-    extra = run("train.py", f"resume={trained_run}", "seed=3", "aux=dbc", timeout=120)
+    extra = run("train.py", f"resume={trained_run}", "seed=3", "aux=dbc", "device=cpu", timeout=120)
     assert extra.returncode == 2 and "seed=3 aux=dbc would be ignored" in extra.stderr, extra.stderr
-    assert "Traceback" not in file.stderr + extra.stderr
+    elsewhere = run("train.py", f"resume={trained_run}", "hydra.run.dir=/tmp/elsewhere", timeout=120)
+    assert elsewhere.returncode == 2 and "drop hydra.run.dir" in elsewhere.stderr
+    assert "Traceback" not in file.stderr + extra.stderr + elsewhere.stderr
     assert sorted(p.name for p in trained_run.iterdir()) == before
+
+
+def test_a_second_trainer_in_a_run_directory_is_refused(trained_run, tmp_path):
+    import fcntl
+
+    run_dir = tmp_path / "r"
+    shutil.copytree(trained_run, run_dir)
+    before = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
+    fd = os.open(run_dir, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX)  # as the first trainer holds it
+    try:
+        result = run("train.py", f"resume={run_dir}", "num_train_frames=400", timeout=120)
+    finally:
+        os.close(fd)
+    assert result.returncode == 2 and f"another train.py is running in {run_dir}" in result.stderr, result.stderr
+    assert {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()} == before
+
+
+@pytest.mark.parametrize("edit, message", [("seed: [", "is not valid YAML"),
+                                           ("aux:\n  name: srl2", "aux.name='srl2' is unknown: aux is one of none")])
+def test_a_hand_edited_config_yaml_that_breaks_is_named(trained_run, tmp_path, edit, message):
+    run_dir = tmp_path / "r"
+    shutil.copytree(trained_run, run_dir)
+    config = run_dir / "config.yaml"
+    text = config.read_text()
+    config.write_text(text.replace("aux:\n  name: srl", edit) if "aux" in edit else text + edit + "\n")
+    result = run("train.py", f"resume={run_dir}", timeout=120)
+    assert result.returncode == 2 and f"error: {config}: " in result.stderr and message in result.stderr, \
+        result.stderr[-2000:]
+
+
+def test_eval_refuses_an_unwritable_out_before_running_episodes(trained_run, monkeypatch, capsys):
+    from omegaconf import OmegaConf
+
+    from srl import cli
+    from srl.config import EvalConfig
+
+    monkeypatch.setattr(cli.os, "access", lambda path, mode: False)  # a read-only mount
+    cfg = OmegaConf.structured(EvalConfig(checkpoint=str(trained_run / "checkpoint.pt"), device="cpu"))
+    with pytest.raises(SystemExit):
+        cli.evaluate(cfg)
+    assert f"{trained_run} is not writable, so the summary could not be saved there" in capsys.readouterr().err
+
+
+def test_resume_extends_a_run_and_moves_it_to_another_device(trained_run, tmp_path):
+    run_dir = tmp_path / "r"
+    shutil.copytree(trained_run, run_dir)
+    config = (run_dir / "config.yaml").read_text()
+    assert "\ndevice: auto\n" in config and "\nnum_train_frames: 300\n" in config
+    (run_dir / "config.yaml").write_text(config.replace("device: auto", "device: cuda:0"))  # a GPU node's run
+    result = run("train.py", f"resume={run_dir}", "num_train_frames=400", "device=cpu")
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "saved under another config" not in result.stderr  # the two keys resume= may change
+    assert int(float(rows(run_dir / "eval.csv")[-1]["frame"])) == 400
+    recorded = (run_dir / "config.yaml").read_text()
+    assert recorded == config.replace("device: auto", "device: cpu").replace("frames: 300\n", "frames: 400\n")
 
 
 def test_changed_config_in_existing_run_is_refused(trained_run):

@@ -70,6 +70,13 @@ def test_mujoco_gl_values_mujoco_does_not_know_or_that_contradict_render_backend
     with pytest.raises(RenderBackendError, match="render.backend=osmesa asks for osmesa, but MUJOCO_GL=egl"):
         setup_gl("osmesa")
     assert setup_gl("egl") == setup_gl("auto") == "egl"
+    monkeypatch.setenv("MUJOCO_GL", "glfw")
+    for display in ("DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(display, raising=False)
+    with pytest.raises(RenderBackendError, match="MUJOCO_GL=glfw .* needs a display, but DISPLAY is unset"):
+        setup_gl()
+    monkeypatch.setenv("DISPLAY", ":0")
+    assert setup_gl() == "glfw"
 
 
 def test_presets():

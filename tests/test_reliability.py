@@ -114,6 +114,27 @@ def test_restart_before_first_checkpoint_drops_stale_rows_and_episodes(tmp_path,
     assert len(list((run_dir / "replay").glob("*.npz"))) == len(train_rows) == trainer.episode
 
 
+def test_a_run_whose_checkpoints_were_deleted_is_refused_not_restarted(tmp_path):
+    """Restarting from 0 would drop the logs and replay of a run that did checkpoint (e.g. rsync without *.pt)."""
+    run_dir = tmp_path / "r"
+    train(run_dir)
+    for name in ("checkpoint.pt", "checkpoint.prev.pt"):
+        (run_dir / name).unlink()
+    before = {p.name: p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()}
+    with pytest.raises(CheckpointError, match="were moved or deleted. Restore them to resume"):
+        train(run_dir)
+    assert {p.name: p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()} == before
+
+
+def test_resuming_without_the_replay_warns_that_the_experiment_changes(tmp_path, capsys):
+    run_dir = tmp_path / "r"
+    train(run_dir)
+    shutil.rmtree(run_dir / "replay")
+    capsys.readouterr()
+    train(run_dir)  # complete already: nothing runs, but the resume is reported
+    assert "holds none of the episodes the checkpoint's replay had" in capsys.readouterr().err
+
+
 def test_resume_drops_episodes_stored_after_the_checkpoint(tmp_path, monkeypatch):
     """A run killed after a checkpoint resumes with the replay it had then, as with its logs: no experience that its
     frame count does not count."""
