@@ -167,7 +167,11 @@ def check_chosen_names(cfg: DictConfig) -> None:
 
     if not HydraConfig.initialized():
         return
-    choices = HydraConfig.get().runtime.choices
+    from srl.envs.registry import canonical
+
+    choices = dict(HydraConfig.get().runtime.choices)
+    if choices.get("task"):
+        choices["task"] = canonical(choices["task"])  # an alias (dmc/ball_in_cup_catch) names its task's preset
     for group in ("agent", "aux", "belief", "imagine", "task"):
         name = cfg[group].name
         if choices.get(group) not in (None, name):

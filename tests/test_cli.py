@@ -237,6 +237,12 @@ def test_resume_takes_the_run_directory_and_no_other_overrides(trained_run):
     assert sorted(p.name for p in trained_run.iterdir()) == before
 
 
+def test_a_task_alias_chooses_its_task(tmp_path):
+    # The alias picks dmc/cup_catch's preset, so no "task.name renames" refusal: the run gets as far as validation.
+    result = run("train.py", "task=dmc/ball_in_cup_catch", "agent.batch_size=-4", f"hydra.run.dir={tmp_path / 'r'}")
+    assert result.returncode == 2 and "agent.batch_size=-4 is invalid" in result.stderr, result.stderr[-2000:]
+
+
 def test_a_second_trainer_in_a_run_directory_is_refused(trained_run, tmp_path):
     import fcntl
 
