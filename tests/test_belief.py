@@ -10,6 +10,7 @@ from omegaconf import OmegaConf
 
 from srl.belief import (IMAGINERS, REGISTRY, BeliefConfig, BeliefHead, GMMConfig, GRUConfig, LDMConfig, RunningNorm,
                         Transitions, make_belief, make_imaginer)
+from srl.belief.base import at_prefix, rsample
 from srl.belief.gmm import kl_to_uniform, occupancy_coefficients
 from srl.belief.imagine import ImagineConfig
 import srl.belief.ldm as ldm_module
@@ -49,6 +50,18 @@ def stepwise(head, seq: Transitions, mask: torch.Tensor):
     return torch.stack(mus, 1), torch.stack(logvars, 1)
 
 
+def record_elbo_terms(monkeypatch, head):
+    """The (states, prefix, output) of every elbo_terms call loss() makes, for tests that rebuild the loss by hand."""
+    calls, elbo_terms = [], head.elbo_terms
+
+    def recorded(states, prefix):
+        calls.append((states, prefix, elbo_terms(states, prefix)))
+        return calls[-1][2]
+
+    monkeypatch.setattr(head, "elbo_terms", recorded)
+    return calls
+
+
 # --- product of Gaussians (set) ---------------------------------------------------------------------------
 
 def test_set_belief_is_the_precision_weighted_product_with_the_prior():
@@ -86,6 +99,21 @@ def test_set_belief_with_an_empty_context_is_the_prior():
     mu, logvar = head(seq, torch.ones(2, 1))
     torch.testing.assert_close(mu[:, 1], (f_mu / (1 + f_var))[:, 0])
     torch.testing.assert_close(logvar[:, 1].exp(), (f_var / (1 + f_var))[:, 0])
+
+
+def test_set_regulariser_is_kl_weight_times_kl_from_q_to_the_standard_normal():
+    # PEARL: kl_lambda · KL(q ‖ N(0, I)) = 0.3 · ½Σ(σ² + μ² − 1 − log σ²); KL(N(0, I) ‖ q) differs once σ² < 1.
+    torch.manual_seed(11)
+    head = heads(kl_weight=0.3)["set"].double()
+    seq, mask = transitions(2, 5, torch.float64), torch.ones(2, 5, dtype=torch.float64)
+    prefix = torch.tensor([[0, 2, 5], [1, 4, 4]])
+    _, reg, metrics = head.elbo_terms(head.states(seq, mask), prefix)
+    mu, logvar = head(seq, mask)
+    kl = torch.stack([torch.stack([0.5 * (logvar[b, t].exp() + mu[b, t] ** 2 - 1 - logvar[b, t]).sum()
+                                   for t in prefix[b].tolist()]) for b in range(2)])
+    assert kl[:, 1:].min() > 0.1  # the prefixes past the prior are informative: the check is not 0 = 0
+    torch.testing.assert_close(reg, 0.3 * kl, rtol=0, atol=1e-10)
+    torch.testing.assert_close(metrics["belief_kl"], kl.mean(), rtol=0, atol=1e-10)  # logged unweighted
 
 
 # --- forward vs step, masks, loss ------------------------------------------------------------------------
@@ -144,6 +172,63 @@ def test_loss_from_given_states_equals_loss_from_the_sequence(name):
     torch.testing.assert_close(head.belief(states), head(seq, mask))
 
 
+def test_rsample_scales_the_noise_by_the_standard_deviation(monkeypatch):
+    # μ + e^{logvar/2}·ε: with ε = 1 and logvar = log 4 the sample is μ + 2 (the variance would give μ + 4).
+    monkeypatch.setattr(torch, "randn_like", torch.ones_like)
+    mu = torch.tensor([[0.5, -1.0, 3.0]])
+    torch.testing.assert_close(rsample(mu, torch.full_like(mu, math.log(4.0))), mu + 2)
+
+
+@pytest.mark.parametrize("name", HEADS)
+def test_loss_draws_prefixes_from_the_prior_to_the_full_length(monkeypatch, name):
+    # t ∈ 0..len: rand → 1⁻ gives t = len (the whole meta-episode, not L for a padded row), rand = 0 the prior.
+    head = heads(n_prefixes=2)[name]
+    seq, mask = transitions(3, 6), torch.ones(3, 6)
+    mask[1, 4:] = 0
+    mask[2] = 0
+    calls = record_elbo_terms(monkeypatch, head)
+    for u, lengths in [(1 - 1e-7, [6, 4, 0]), (0.0, [0, 0, 0])]:
+        monkeypatch.setattr(torch, "rand", lambda *shape, u=u, **kw: torch.full(shape, u, **kw))
+        head.loss(seq, mask)
+        assert calls[-1][1].tolist() == [[n, n] for n in lengths]
+
+
+@pytest.mark.parametrize("name", HEADS)
+def test_loss_ignores_the_rewards_of_padded_steps(name):
+    head = heads(n_prefixes=4)[name].eval()
+    seq, mask = transitions(3, 6), torch.ones(3, 6)
+    mask[1, 3:] = 0
+    mask[2, 5:] = 0
+    torch.manual_seed(13)  # the same prefixes, samples and dropout masks in both losses
+    expected, _ = head.loss(seq, mask)
+    padded = Transitions(seq.z, seq.action, torch.where(mask.unsqueeze(-1) > 0, seq.reward, 1e3), seq.z_next)
+    torch.manual_seed(13)
+    got, _ = head.loss(padded, mask)
+    torch.testing.assert_close(got, expected)
+
+
+@pytest.mark.parametrize("name", HEADS)
+def test_loss_sums_the_squared_reward_errors_over_the_meta_episode(monkeypatch, name):
+    # Per prefix Σ_j (r̂(b_t, z_j, a_j, z_{j+1}) − r_j)² over the real steps (a sum, not a mean over them), then the
+    # mean over rows and prefixes, plus the mean regulariser; p_drop = 0 makes the decoder deterministic.
+    torch.manual_seed(14)
+    head = heads(n_prefixes=3, p_drop=0.0)[name].eval()
+    seq, mask = transitions(2, 4), torch.ones(2, 4)
+    mask[1, 2:] = 0
+    calls = record_elbo_terms(monkeypatch, head)
+    loss, metrics = head.loss(seq, mask)
+    samples, reg, _ = calls[0][2]
+    rec = torch.zeros(2, 3)
+    with torch.no_grad():
+        for b in range(2):
+            for p in range(3):
+                for j in range(int(mask[b].sum())):
+                    r_hat = head.decoder(samples[b, p], seq.z[b, j], seq.action[b, j], seq.z_next[b, j])
+                    rec[b, p] += (r_hat - seq.reward[b, j]).pow(2).sum()
+    torch.testing.assert_close(metrics["reward_rec"].detach(), rec.mean())
+    torch.testing.assert_close(loss.detach(), reg.mean().detach() + rec.mean())
+
+
 def test_policy_input_is_detached_only_when_the_elbo_trains_the_head():
     seq, mask = transitions(2, 3), torch.ones(2, 3)
     with_decoder, critic_trained = heads()["gru"], heads(decoder=False)["gru"]
@@ -172,6 +257,23 @@ def test_gru_kl_regulariser_is_between_consecutive_prefixes():
         kl = 0.5 * (pv.log() - logvar[b, t] + (var[b, t] + (mu[b, t] - pm) ** 2) / pv - 1).sum()
         col = prefix[b].tolist().index(t)
         torch.testing.assert_close(reg[b, col], kl)
+
+
+def test_gru_kl_regulariser_trains_the_previous_belief_too():
+    # VariBAD's KL(q_t ‖ q_{t−1}) is an ELBO term of one encoder: the gradient reaches q_{t−1} too (a stop-gradient
+    # on it drops half of the KL's gradient). Reference: autograd of the KL formula on the same states.
+    torch.manual_seed(12)
+    head = heads(kl_weight=1.0)["gru"]
+    seq, mask = transitions(2, 5), torch.ones(2, 5)
+    states = head.states(seq, mask).detach().requires_grad_()
+    head.elbo_terms(states, torch.tensor([[3], [1]]))[1].sum().backward()
+    ref = states.detach().clone().requires_grad_()
+    mu, logvar = head.head(ref).chunk(2, -1)
+    kl = sum(0.5 * (logvar[b, t - 1] - logvar[b, t] + (logvar[b, t].exp() + (mu[b, t] - mu[b, t - 1]) ** 2)
+                    / logvar[b, t - 1].exp() - 1).sum() for b, t in [(0, 3), (1, 1)])
+    kl.backward()
+    assert states.grad[0, 2].abs().sum() > 0 and states.grad[1, 0].abs().sum() > 0  # h_{t−1} gets gradient
+    torch.testing.assert_close(states.grad, ref.grad)
 
 
 # --- gmm -------------------------------------------------------------------------------------------------
@@ -233,6 +335,38 @@ def test_gmm_tracks_the_running_mean_composition_in_training_only():
     assert head.y_mean.sum().item() == pytest.approx(1.0, abs=1e-6)
 
 
+def test_gmm_kl_is_from_q_of_z_to_the_prior_of_the_drawn_composition(monkeypatch):
+    # KL(q(z|h,y) ‖ p(z|y)) at the Gumbel-softmax sample y (not at ω = q(y|h)), q first; the other terms off.
+    torch.manual_seed(15)
+    head = make_belief(GMMConfig(n_subtasks=3, kl_weight=1.0, cat_coef=0.0, occ_coef=0.0), D, A, "dmc")
+    seq, mask, prefix = transitions(2, 4), torch.ones(2, 4), torch.tensor([[0, 2], [4, 3]])
+    y = torch.tensor([[[0.9, 0.05, 0.05], [0.1, 0.2, 0.7]], [[0.0, 1.0, 0.0], [0.3, 0.3, 0.4]]])
+    monkeypatch.setattr(torch.nn.functional, "gumbel_softmax", lambda logits, **kw: y)
+    states = head.states(seq, mask)
+    _, reg, _ = head.elbo_terms(states, prefix)
+    with torch.no_grad():
+        h = states.gather(1, prefix.unsqueeze(-1).expand(-1, -1, head.cfg.hidden_dim))
+        q_mu, q_logvar = head.z_head(torch.cat([h, y], -1)).chunk(2, -1)
+        p_mu, p_logvar = (y @ head.prior.weight.T).chunk(2, -1)  # the prior is linear in y, without a bias
+        kl = 0.5 * (p_logvar - q_logvar + (q_logvar.exp() + (q_mu - p_mu) ** 2) / p_logvar.exp() - 1).sum(-1)
+    torch.testing.assert_close(reg.detach(), kl)
+
+
+def test_gmm_running_composition_moves_toward_the_batch_mean_at_its_momentum(monkeypatch):
+    # One training ELBO: ȳ ← (1 − m)·ȳ + m·mean(ω), ω = q(y|h) at the drawn prefixes; ȳ starts uniform.
+    torch.manual_seed(16)
+    head = make_belief(GMMConfig(n_subtasks=4, y_mean_momentum=0.2), D, A, "dmc").train()
+    assert torch.equal(head.y_mean, torch.full((4,), 0.25))
+    start = torch.tensor([0.7, 0.1, 0.1, 0.1])  # far from mean(ω), so a swapped momentum shows plainly
+    head.y_mean.copy_(start)
+    calls = record_elbo_terms(monkeypatch, head)
+    head.loss(transitions(3, 4), torch.ones(3, 4))
+    states, prefix, _ = calls[0]
+    with torch.no_grad():
+        omega = head.y_logits(at_prefix(states, prefix)).softmax(-1).mean((0, 1))
+    torch.testing.assert_close(head.y_mean, 0.8 * start + 0.2 * omega)
+
+
 # --- decoder ---------------------------------------------------------------------------------------------
 
 def test_decoder_drops_every_input_but_the_belief_even_in_eval_mode():
@@ -251,6 +385,20 @@ def test_decoder_drops_every_input_but_the_belief_even_in_eval_mode():
     torch.testing.assert_close(seen["t"][kept], torch.cat([z, a, z2], -1)[kept] / 0.3)
     first = head.decoder(b, z, a, z2, dropout=False)
     torch.testing.assert_close(head.decoder(b, z, a, z2, dropout=False), first)
+
+
+def test_decoder_drops_each_transition_input_on_its_own():
+    # One mask per input feature: a row keeps or drops all n = 2D + A of them w.p. 0.3ⁿ + 0.7ⁿ ≈ 0.007 (not 1, as
+    # with one mask per row).
+    torch.manual_seed(20)
+    head = make_belief(GRUConfig(dim=4, p_drop=0.7), D, A, "dmc")
+    seen = {}
+    head.decoder.transition_in.register_forward_hook(lambda m, inp, out: seen.update(t=inp[0]))
+    head.decoder(torch.randn(4000, 4), torch.randn(4000, D), torch.randn(4000, A), torch.randn(4000, D))
+    dropped = seen["t"] == 0
+    n = 2 * D + A
+    whole = (dropped.all(-1) | (~dropped).all(-1)).float().mean().item()
+    assert whole == pytest.approx(0.3 ** n + 0.7 ** n, abs=0.01)
 
 
 def test_decoder_dropout_defaults_by_suite():
@@ -308,6 +456,36 @@ def test_ldm_rewards_decode_the_mixture_of_source_beliefs(monkeypatch):
                                                               sources.z_next))), torch.ones(B, 1, L))
 
 
+@pytest.mark.parametrize("beta,n", [(2.0, 2), (4.0, 3)])
+def test_ldm_weights_spread_as_a_scaled_flat_dirichlet(beta, n):
+    # α = β·u − (β−1)/n, u ~ Dir(1_n): Var(α_i) = β²·Var(u_i) = β²(n−1)/(n²(n+1)), 1/3 for β = 2, n = 2; a
+    # Dirichlet(β·1_n) has the same mean 1/n but a smaller spread.
+    torch.manual_seed(17)
+    alpha = ldm_weights(40_000, n, beta)
+    want = beta ** 2 * (n - 1) / (n ** 2 * (n + 1))
+    torch.testing.assert_close(alpha.var(0), torch.full((n,), want), rtol=0.05, atol=0)
+
+
+def test_ldm_mixes_samples_of_the_source_beliefs_not_their_means(monkeypatch):
+    # b̃_t = Σ_i α_i b_t^(i), b^(i) ~ q_i: with the sample pinned at μ + σ (ε = 1) the σ must show in the mixture.
+    torch.manual_seed(18)
+    head = heads(p_drop=0.0)["gru"]
+    imaginer = make_imaginer(LDMConfig(n_mix=2, beta=1.0), head)
+    B, n, L = 2, 2, 4
+    seq, mask, flat = transitions(B, L), torch.ones(B, L), transitions(B * n, L)
+    sources = flat.map(lambda x: x.unflatten(0, (B, n)))
+    alpha = torch.tensor([[0.3, 0.7], [1.2, -0.2]])
+    monkeypatch.setattr(ldm_module, "ldm_weights", lambda *args: alpha)
+    monkeypatch.setattr(ldm_module, "rsample", lambda mu, logvar: mu + (0.5 * logvar).exp())
+    with torch.no_grad():
+        mu, logvar = head(flat, torch.ones(B * n, L))
+        sample = (mu + (0.5 * logvar).exp()).unflatten(0, (B, n))  # (B, n, L+1, d)
+        mixed = alpha[:, 0, None, None] * sample[:, 0] + alpha[:, 1, None, None] * sample[:, 1]
+        want = head.decoder(mixed[:, :L], seq.z, seq.action, seq.z_next)
+    torch.testing.assert_close(imaginer.mixed_beliefs(sources, torch.ones(B, n, L)), mixed)
+    torch.testing.assert_close(imaginer(seq, mask, sources, torch.ones(B, n, L)), want)
+
+
 def test_ldm_collection_task_pays_the_relabelling_rewards_step_by_step():
     """Online (one transition at a time, as the trainer collects) and relabelled rewards of one mixture agree."""
     head = heads(p_drop=0.0)["gru"]
@@ -352,6 +530,16 @@ def test_sdvt_compositions_and_rewards():
     mask[0, 2:] = 0
     reward = imaginer(seq, mask)
     assert reward.shape == (2, 4, 1) and torch.equal(reward[0, 2:], torch.zeros(2, 1))
+
+
+@pytest.mark.parametrize("y_mean", [[0.5, 0.5], [0.6, 0.3, 0.1]])
+def test_sdvt_compositions_spread_as_dirichlet_of_the_running_mean(y_mean):
+    # ỹ ~ Dir(ȳ): Var(ỹ_k) = ȳ_k(1 − ȳ_k)/(Σȳ + 1), 0.125 for ȳ = (½, ½); Dir(K·ȳ) has the same mean, Var 1/12.
+    torch.manual_seed(19)
+    y_mean = torch.tensor(y_mean)
+    y = sdvt_compositions(y_mean, 40_000)
+    # rtol: the small ȳ_k's heavy tail; Dir(K·ȳ) is off by a factor (Σȳ + 1)/(K·Σȳ + 1) ≤ 2/3.
+    torch.testing.assert_close(y.var(0), y_mean * (1 - y_mean) / (y_mean.sum() + 1), rtol=0.1, atol=0)
 
 
 def test_imaginers_check_their_head():
