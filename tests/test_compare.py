@@ -293,3 +293,67 @@ def test_probability_of_improvement_counts_rounding_noise_as_a_tie():
     x, y = np.array([-1.45, -1.6857142857142855]), np.array([-1.6857142857142857, -1.84])
     row = probability_of_improvement({"t": {"a": x, "b": y}}, reps=REPS).query("task == 't' and x == 'a'").iloc[0]
     assert row.value == pytest.approx((3 + 0.5) / 4)  # three of the four pairs won, one tied
+
+
+def test_reverse_pairs_keep_their_ci_around_the_value():
+    from srl.compare.stats import probability_of_improvement
+
+    # Overlapping scores: P(a > b) is strictly between 0 and 1 on most resamples, so every CI has width.
+    final = {"t": {"a": np.array([0.1, 0.4, 0.5, 0.7, 0.9]), "b": np.array([0.2, 0.3, 0.45, 0.6, 0.65])}}
+    poi = probability_of_improvement(final, reps=REPS)
+    assert len(poi) == 4  # (t, all) × (a over b, b over a)
+    assert (poi.lo < poi.hi).all()
+    assert ((poi.lo <= poi.value + 1e-12) & (poi.value <= poi.hi + 1e-12)).all()
+    forward, reverse = (poi.query(f"task == 't' and x == '{x}'").iloc[0] for x in ("a", "b"))
+    # P(b > a) = 1 − P(a > b) on every resample: the reverse CI is the forward one mirrored, lo from 1 − hi.
+    assert (reverse.value, reverse.lo, reverse.hi) == pytest.approx((1 - forward.value, 1 - forward.hi,
+                                                                     1 - forward.lo))
+
+
+def test_the_bootstrap_seed_sets_the_cis():
+    from srl.compare.stats import probability_of_improvement
+
+    final = {"t": {"a": np.array([0.1, 0.4, 0.5, 0.7, 0.9]), "b": np.array([0.2, 0.3, 0.45, 0.6, 0.65])}}
+
+    def cis(table: pd.DataFrame) -> np.ndarray:
+        return table[["lo", "hi"]].to_numpy()
+
+    agg = {seed: cis(aggregate(final, reps=REPS, seed=seed)) for seed in (0, 1)}
+    np.testing.assert_array_equal(cis(aggregate(final, reps=REPS, seed=0)), agg[0])  # reproducible
+    assert not np.allclose(agg[0], agg[1], equal_nan=True)  # another seed, other resamples
+    poi = {seed: cis(probability_of_improvement(final, reps=REPS, seed=seed)) for seed in (0, 1)}
+    np.testing.assert_array_equal(cis(probability_of_improvement(final, reps=REPS, seed=0)), poi[0])
+    assert not np.allclose(poi[0], poi[1])
+
+
+def test_probability_of_improvement_over_all_tasks_is_the_mean_of_the_tasks():
+    from srl.compare.stats import probability_of_improvement
+
+    # a beats b on every run pair of t1 and t2 (PoI 1) and loses every one on t3 (PoI 0).
+    a, b = np.array([0.8, 0.9, 1.0]), np.array([0.1, 0.2, 0.3])
+    final = {"t1": {"a": a, "b": b}, "t2": {"a": a, "b": b}, "t3": {"a": b, "b": a}}
+    poi = probability_of_improvement(final, reps=REPS).set_index(["task", "x"]).value
+    assert [poi[(t, "a")] for t in ("t1", "t2", "t3")] == [1, 1, 0]
+    assert poi[("all", "a")] == pytest.approx(2 / 3)  # the mean of 1, 1, 0 (their median would be 1)
+    assert poi[("all", "b")] == pytest.approx(1 / 3)
+
+
+def test_performance_profile_is_the_fraction_of_runs_above_each_tau():
+    from srl.compare.stats import performance_profiles
+
+    final = {"t": {"a": np.array([0.2, 0.4, 0.6, 0.8])}}
+    taus = np.array([0.1, 0.5, 0.7])  # not symmetric: a reversed order gives another profile
+    profiles, cis = performance_profiles(final, taus, reps=REPS)
+    np.testing.assert_allclose(profiles["a"], [1.0, 0.5, 0.25])  # 4, 2 and 1 of the 4 runs score above τ
+    assert cis["a"].shape == (2, 3)
+
+
+def test_tau_range_covers_scores_outside_the_unit_interval():
+    from srl.compare.stats import tau_range
+
+    inside = {"t": {"a": np.array([0.2, 0.6]), "b": np.array([0.3])}}
+    np.testing.assert_allclose(tau_range(inside, unit=True, num=5), np.linspace(0, 1, 5))
+    # A normalised score past the bounds (a run above the max return): the profile must still reach it.
+    outside = {"t": {"a": np.array([0.2, 1.5]), "b": np.array([-0.25])}}
+    np.testing.assert_allclose(tau_range(outside, unit=True, num=5), np.linspace(-0.25, 1.5, 5))
+    np.testing.assert_allclose(tau_range(inside, unit=False, num=3), [0.2, 0.4, 0.6])  # raw: the scores' range

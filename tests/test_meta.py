@@ -197,6 +197,21 @@ def test_window_cuts_long_meta_episodes_and_keeps_indices_consistent():
         assert window_start == 0 or prefix[i] >= 2
 
 
+def test_cut_windows_train_only_transitions_with_a_whole_nstep_target():
+    replay = meta_replay(nstep=2)
+    fill(replay, [(0, 0, [4, 4]), (1, 1, [3, 4]), (2, 2, [10, 10])])  # no terminations
+    batch = replay.sample_meta(3, 256, np.random.default_rng(3), window=6, burn_in=2)
+    total = np.array([{0: 8, 1: 7, 2: 20}[m] for m in batch["meta_id"].tolist()])
+    inner = batch["meta_step"] - batch["prefix"] + 6 < total  # windows that stop before their meta-episode does
+    assert 0 < inner.sum() < 256
+    # The window's last nstep - 1 transitions would bootstrap on the cut, not on their n-th next step: never drawn.
+    assert (batch["prefix"][inner] < 6 - 2 + 1).all()
+    np.testing.assert_array_equal(batch["next_prefix"][inner] - batch["prefix"][inner], 2)
+    np.testing.assert_allclose(batch["discount"][inner, 0], 0.5 ** 2)
+    # A window that ends the meta-episode trains up to its last transition (a shorter target, as at any end).
+    assert batch["prefix"][~inner].max() == 5
+
+
 def tiny_learner(name: str = "gru", decoder: bool = True, imagine: str = "none") -> BeliefLearner:
     torch.manual_seed(0)
     cfg = {"name": name, "dim": 3, "hidden_dim": 16, "decoder": decoder, "decoder_hidden": 16}
@@ -213,29 +228,57 @@ def torch_batch(replay: ReplayBuffer, seed: int = 0, num_meta: int = 3, batch: i
     return {k: torch.from_numpy(v) for k, v in replay.sample_meta(num_meta, batch, np.random.default_rng(seed)).items()}
 
 
+def online_beliefs(learner: BeliefLearner, truth: dict, metas: list[tuple[int, int, list[int]]],
+                   reward: float | None = None) -> dict:
+    """{(meta id, step): raw belief (1, 2d) before that transition}, stepped as while acting, for every step of
+    the meta-episodes fill() stored (and the one after the last); `reward` replaces the stored rewards."""
+    online = {}
+    for _, meta_id, lengths in metas:
+        state = learner.head.init(1)
+        for step in range(sum(lengths)):
+            online[(meta_id, step)] = torch.cat(learner.head.belief(state), -1)
+            stored, value = truth[(meta_id, step)]
+            z = encode_stub(torch.tensor(frame(value))[None])
+            z_next = encode_stub(torch.tensor(frame(value + 1))[None])
+            r = torch.tensor([[stored if reward is None else reward]])
+            state, _ = learner.head.step(state, z, torch.full((1, 2), step / 100), r, z_next)
+        online[(meta_id, sum(lengths))] = torch.cat(learner.head.belief(state), -1)
+    return online
+
+
 @pytest.mark.parametrize("name", [name for name, (_, head) in BELIEF_HEADS.items() if head is not None])
 def test_beliefs_recomputed_at_sample_time_equal_the_running_belief(name):
     """What the agent acted on (step by step while collecting) is what the update sees (from the stored prefix)."""
     learner = tiny_learner(name)
     replay = meta_replay()
-    truth = fill(replay, [(0, 0, [3, 4]), (1, 1, [5, 2]), (2, 2, [4, 4])])
-    online = {}  # (meta id, step) -> raw belief before that transition
-    for meta_id, lengths in ((0, [3, 4]), (1, [5, 2]), (2, [4, 4])):
-        state = learner.head.init(1)
-        step = 0
-        for length in lengths:
-            for _ in range(length):
-                online[(meta_id, step)] = torch.cat(learner.head.belief(state), -1)
-                reward, value = truth[(meta_id, step)]
-                z = encode_stub(torch.tensor(frame(value))[None])
-                z_next = encode_stub(torch.tensor(frame(value + 1))[None])
-                state, _ = learner.head.step(state, z, torch.full((1, 2), step / 100), torch.tensor([[reward]]), z_next)
-                step += 1
+    metas = [(0, 0, [3, 4]), (1, 1, [5, 2]), (2, 2, [4, 4])]
+    online = online_beliefs(learner, fill(replay, metas), metas)
     batch = torch_batch(replay)
     ctx = learner.policy_context(batch, encode_stub)
     for i in range(32):
-        key = (int(batch["meta_id"][i]), int(batch["meta_step"][i]))
-        torch.testing.assert_close(ctx.context[i], learner.norm(online[key])[0], rtol=1e-5, atol=1e-5)
+        meta_id, step = int(batch["meta_id"][i]), int(batch["meta_step"][i])
+        torch.testing.assert_close(ctx.context[i], learner.norm(online[(meta_id, step)])[0], rtol=1e-5, atol=1e-5)
+        # The critic bootstraps on the belief at next_obs: the n-step target's steps later (window=0: prefix = step).
+        after = step + int(batch["next_prefix"][i] - batch["prefix"][i])
+        assert after > step
+        torch.testing.assert_close(ctx.next_context[i], learner.norm(online[(meta_id, after)])[0], rtol=1e-5,
+                                   atol=1e-5)
+
+
+def test_the_normaliser_learns_from_the_valid_prefixes_only():
+    learner = tiny_learner("gru")
+    replay = meta_replay()
+    metas = [(0, 0, [3, 4]), (1, 1, [2]), (2, 2, [4, 4])]  # 7, 2 and 8 steps: the shorter two are padded
+    online = online_beliefs(learner, fill(replay, metas), metas)
+    batch = torch_batch(replay)
+    assert sorted(batch["meta_task"].tolist()) == [0, 1, 2]  # each meta-episode once, whole (window=0)
+    learner.policy_context(batch, encode_stub)
+    # One update from an empty normaliser: the plain mean and (biased) variance of every meta-episode's beliefs at
+    # prefixes 0..L, never the padding's repeats of the last one.
+    valid = torch.cat(list(online.values()))  # (8 + 3 + 9, 2d)
+    assert learner.norm.count == len(valid) == 20
+    torch.testing.assert_close(learner.norm.mean, valid.mean(0), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(learner.norm.var, valid.var(0, unbiased=False), rtol=1e-4, atol=1e-6)
 
 
 def test_context_gradient_reaches_the_head_only_without_a_decoder():
@@ -278,6 +321,26 @@ def test_imaginary_rows_get_relabelled_rewards_and_never_train_the_head():
     torch.testing.assert_close(ctx.reward[~imaginary], batch["reward"][~imaginary])
     assert ctx.metrics["imaginary_rows"] == pytest.approx(imaginary.float().mean().item())
     assert not ctx.reward.requires_grad and not ctx.context.requires_grad
+
+
+def test_imaginary_rows_see_the_belief_of_their_imaginary_rewards():
+    learner = tiny_learner("gru")
+    learner.imaginer = ConstantImaginer(ImagineConfig(name="const", fraction=0.5), learner.head)
+    replay = meta_replay(nstep=3)
+    metas = [(0, 0, [3, 4]), (1, 1, [5, 2]), (2, 2, [4, 4]), (3, 3, [6])]
+    truth = fill(replay, metas)
+    real, relabelled = online_beliefs(learner, truth, metas), online_beliefs(learner, truth, metas, reward=1.0)
+    batch = torch_batch(replay, num_meta=4, batch=64)
+    ctx = learner.policy_context(batch, encode_stub)  # norm() below: the statistics as this update left them
+    imaginary = batch["meta_row"] < 2  # round(0.5 * 4) meta-episodes, the first of the (random) draw
+    assert 0 < imaginary.sum() < 64
+    for i in range(64):
+        # r̃ = 1: a relabelled row's belief (now and at next_obs) is the head's on the same steps rewarded 1.
+        online = relabelled if imaginary[i] else real
+        key = int(batch["meta_id"][i])
+        for got, at in ((ctx.context, "prefix"), (ctx.next_context, "next_prefix")):
+            want = learner.norm(online[(key, int(batch[at][i]))])[0]
+            torch.testing.assert_close(got[i], want, rtol=1e-5, atol=1e-5)
 
 
 def test_meta_episodes_collected_in_imaginary_tasks_train_the_policy_but_not_the_head():
