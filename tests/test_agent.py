@@ -8,6 +8,7 @@ import srl.agent as agent_module
 from srl.agent import DrQV2Agent, linear_schedule
 from srl.config import AgentConfig, DynamicsConfig, TaskConfig
 from srl.losses import REGISTRY
+from srl.nets import shift_crop
 
 
 def tiny_agent(aux: str = "none") -> DrQV2Agent:
@@ -165,3 +166,90 @@ def test_state_dict_round_trip():
     for k, v in a.critic.state_dict().items():
         assert torch.equal(v, b.critic.state_dict()[k])
     assert b.critic_opt.state_dict()["state"].keys() == a.critic_opt.state_dict()["state"].keys()
+
+
+def fixed_normal(magnitude: float):
+    """A torch.randn stand-in: ε = +m, −m, +m, … in flat order, so that a draw's noise is known exactly."""
+    def randn(*size, dtype=None, device=None, **_):
+        shape = torch.Size(size[0] if len(size) == 1 and not isinstance(size[0], int) else size)
+        signs = torch.where(torch.arange(shape.numel()) % 2 == 0, 1.0, -1.0)
+        return (magnitude * signs).reshape(shape).to(dtype or torch.float32)
+    return randn
+
+
+def test_target_and_actor_actions_carry_noise_clipped_at_stddev_clip(monkeypatch):
+    monkeypatch.setattr(agent_module, "random_shift", lambda x: x)
+    agent = tiny_agent()
+    agent.task.stddev_init = agent.task.stddev_final = 1.0  # σ = 1, ε = ±2: σ·ε = ±2 is clipped to ±0.3
+    batch = tiny_batch()
+    enc, actor = copy.deepcopy(agent.encoder), copy.deepcopy(agent.actor)
+    seen = {"critic": [], "target": []}
+    agent.critic.q1.register_forward_pre_hook(lambda _m, args: seen["critic"].append(args[0][:, -2:].clone()))
+    agent.critic_target.q1.register_forward_pre_hook(lambda _m, args: seen["target"].append(args[0][:, -2:].clone()))
+    with torch.no_grad():
+        h, h_next = enc(batch["obs"]), enc(batch["next_obs"])
+        mean, mean_next = mean_action(actor, h), mean_action(actor, h_next)
+    signs = torch.tensor([[1.0, -1.0]])
+    monkeypatch.setattr(torch, "randn", fixed_normal(2.0))
+    agent.update(batch, step=0)
+
+    # a' ~ π(s') and ã ~ π(s) (DrQ-v2): clamp(mean + clamp(σ·ε, −0.3, 0.3), −1, 1), the bounds less 1e-6.
+    (a_next,), (_buffer_action, a_tilde) = seen["target"], seen["critic"]
+    want_next = (mean_next + 0.3 * signs).clamp(-1 + 1e-6, 1 - 1e-6)
+    want_tilde = (mean + 0.3 * signs).clamp(-1 + 1e-6, 1 - 1e-6)
+    torch.testing.assert_close(a_next, want_next)
+    torch.testing.assert_close(a_tilde, want_tilde)
+    # The check has power: these differ from the mean (σ = 0) and from the unclipped draw clamp(mean ± 2).
+    for want, mu in ((want_next, mean_next), (want_tilde, mean)):
+        assert (want - mu).abs().max() > 0.1
+        assert (want - (mu + 2.0 * signs).clamp(-1 + 1e-6, 1 - 1e-6)).abs().max() > 0.1
+
+
+def test_acting_noise_is_not_clipped(monkeypatch):
+    # DrQ-v2 acts with dist.sample(clip=None): only the [-1, 1] range bounds an exploration draw, not stddev_clip.
+    agent = tiny_agent()
+    agent.task.stddev_init = agent.task.stddev_final = 1.0
+    with torch.no_grad():  # a policy mean of exactly 0
+        agent.actor.policy[4].weight.zero_()
+        agent.actor.policy[4].bias.zero_()
+    obs = torch.randint(0, 256, (9, 16, 16), dtype=torch.uint8).numpy()
+    torch.manual_seed(0)
+    draws = np.stack([agent.act(obs, step=0, eval_mode=False) for _ in range(300)])
+    assert (np.abs(draws) > 0.3).mean() > 0.6  # P(|N(0, 1)| > 0.3) = 0.76; clipped at 0.3 it would be 0
+    np.testing.assert_allclose(draws.std(0), 0.72, atol=0.06)  # clamp(N(0, 1), −1, 1) has std 0.718
+    with monkeypatch.context() as m:
+        m.setattr(torch, "randn", fixed_normal(0.8))
+        np.testing.assert_allclose(agent.act(obs, step=0, eval_mode=False), [0.8, -0.8], rtol=1e-6)
+
+
+def test_next_obs_is_augmented_before_the_target_encodes_it(monkeypatch):
+    # A fixed shift stands in for the random one: the target must bootstrap from the shifted s', not the raw one.
+    def shift(x):
+        return shift_crop(x, torch.tensor([[8, 0]]).expand(x.shape[0], 2), pad=4)
+
+    monkeypatch.setattr(agent_module, "random_shift", shift)
+    agent = tiny_agent()
+    batch = tiny_batch()
+    enc, actor, target = (copy.deepcopy(m) for m in (agent.encoder, agent.actor, agent.critic_target))
+    with torch.no_grad():
+        h_next = enc(shift(batch["next_obs"]))
+        y = batch["reward"] + batch["discount"] * q_min(target, h_next, mean_action(actor, h_next))  # σ = 0
+        raw = batch["reward"] + batch["discount"] * q_min(target, enc(batch["next_obs"]),
+                                                          mean_action(actor, enc(batch["next_obs"])))
+    metrics = agent.update(batch, step=0, log=True)
+    assert metrics["critic_target_q"] == pytest.approx(y.mean().item(), rel=1e-5)
+    assert abs(y.mean().item() - raw.mean().item()) > 1e-3  # the check can tell the two apart
+
+
+def test_uniform_exploration_ends_at_num_expl_steps():
+    agent = tiny_agent()  # σ = 0: a policy draw is the policy mean
+    agent.cfg.num_expl_steps = 10
+    obs = torch.randint(0, 256, (9, 16, 16), dtype=torch.uint8).numpy()
+    mean = agent.act(obs, step=0, eval_mode=True)
+    np.random.seed(0)
+    want = np.random.uniform(-1.0, 1.0, 2).astype(np.float32)
+    np.random.seed(0)
+    np.testing.assert_array_equal(agent.act(obs, step=9, eval_mode=False), want)  # the last uniform step
+    assert np.abs(want - mean).max() > 1e-3
+    for step in (10, 11, 10**6):  # from step num_expl_steps on, the policy acts
+        np.testing.assert_allclose(agent.act(obs, step=step, eval_mode=False), mean, atol=1e-6)

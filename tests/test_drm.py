@@ -60,6 +60,37 @@ def test_dormant_ratio_counts_known_dead_units():
     assert dormant_ratio(net, x, threshold=0.025) == pytest.approx(6 / 9)  # an all-zero layer is fully dormant
 
 
+def constant_layer(in_dim: int, outputs: list[float]) -> nn.Linear:
+    """A Linear whose output is `outputs` for any input (zero weight)."""
+    layer = nn.Linear(in_dim, len(outputs))
+    with torch.no_grad():
+        layer.weight.zero_()
+        layer.bias.copy_(torch.tensor(outputs))
+    return layer
+
+
+def test_dormant_threshold_is_relative_to_each_layers_own_mean():
+    # Layer A: scores [0.1, 13.3 ×3], mean 10, threshold 0.25: 0.1 is dormant (not under an absolute 0.025).
+    # Layer B: scores [0.02 ×2, 0.98 ×2], mean 0.5, threshold 0.0125: none is dormant (both are under an absolute
+    # 0.025, and under 0.025 × the mean over all layers, 5.25 → 0.131, which would also count A's unit: 3/8).
+    net = nn.Sequential(constant_layer(3, [0.1, 13.3, 13.3, 13.3]), nn.ReLU(inplace=True),
+                        constant_layer(4, [0.02, 0.02, 0.98, 0.98]), nn.ReLU(inplace=True))
+    assert dormant_ratio(net, torch.randn(16, 3), threshold=0.025) == pytest.approx(1 / 8)
+
+
+def test_dormant_score_is_mean_absolute_activation():
+    # No ReLU after this Linear: unit 0 outputs ±1 (mean 0, mean |·| 1), unit 1 a constant 1. Both score 1, so
+    # neither is dormant; scored by |mean| unit 0 would be 0 and dormant.
+    net = nn.Linear(1, 2)
+    with torch.no_grad():
+        net.weight.copy_(torch.tensor([[1.0], [0.0]]))
+        net.bias.copy_(torch.tensor([0.0, 1.0]))
+    x = torch.tensor([[1.0], [-1.0]]).repeat(8, 1)
+    assert dormant_ratio(net, x, threshold=0.025) == 0.0
+    # A batch of 3D inputs (B, T, ·) averages over every leading dimension.
+    assert dormant_ratio(net, x.reshape(4, 4, 1), threshold=0.025) == 0.0
+
+
 def test_dormant_ratio_of_the_actor_uses_every_linear():
     agent = tiny_agent()
     h = agent.encoder(tiny_batch()["obs"])

@@ -1,3 +1,4 @@
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -77,3 +78,23 @@ def test_truncated_normal_clips_noise_and_range():
     loc.requires_grad_(True)
     TruncatedNormal(loc, torch.full_like(loc, 1.0)).sample(clip=0.3).sum().backward()
     assert torch.all(loc.grad == 1.0)  # straight-through gradient through the clamp
+
+
+def test_noise_is_scaled_by_sigma_before_it_is_clipped(monkeypatch):
+    # DrQ-v2: noise = clamp(σ·ε, −c, c), so |noise| reaches c; clipping ε first would cap it at c·σ (0.15 here).
+    eps = torch.tensor([[-3.0, -0.4, 0.2, 0.4, 3.0]])
+    monkeypatch.setattr(torch, "randn", lambda *args, **kwargs: eps.clone())
+    loc = torch.full((1, 5), 0.1)
+    dist = TruncatedNormal(loc, torch.full_like(loc, 0.5))
+    # σ·ε = [-1.5, -0.2, 0.1, 0.2, 1.5]: clipped at ±0.3, then added to the mean 0.1.
+    torch.testing.assert_close(dist.sample(clip=0.3), torch.tensor([[-0.2, -0.1, 0.2, 0.3, 0.4]]))
+    # Unclipped noise: only the action range [-1, 1] (less eps) bounds it.
+    torch.testing.assert_close(dist.sample(), torch.tensor([[-1.0 + 1e-6, -0.1, 0.2, 0.3, 1.0 - 1e-6]]))
+
+
+def test_clipped_noise_reaches_the_clip_not_clip_times_sigma():
+    torch.manual_seed(0)
+    loc = torch.zeros(10000, 1)
+    sample = TruncatedNormal(loc, torch.full_like(loc, 0.5)).sample(clip=0.3)
+    assert sample.abs().max() == pytest.approx(0.3)  # P(|N(0, 0.5²)| > 0.3) = 0.55: most draws sit at the clip
+    assert (sample.abs() > 0.2999).float().mean() == pytest.approx(0.55, abs=0.03)
