@@ -180,7 +180,7 @@ def check_chosen_names(cfg: DictConfig) -> None:
 
 
 def check_device(name: str) -> None:
-    """Refuse a CUDA device this torch cannot use, before anything runs."""
+    """Refuse, before anything runs, a device torch does not parse or a CUDA device this torch cannot use."""
     import torch
 
     if name == "auto":

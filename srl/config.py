@@ -319,9 +319,9 @@ def typed_config(text: str) -> DictConfig:
     """The YAML merged into its schemas (a DictConfig): keys it lacks, e.g. from an older srl, get their defaults."""
     from omegaconf import OmegaConf
 
-    from srl import belief, losses
-
     import yaml
+
+    from srl import belief, losses
 
     try:
         raw = OmegaConf.create(text)
@@ -330,18 +330,18 @@ def typed_config(text: str) -> DictConfig:
     if not isinstance(raw, DictConfig):
         raise ValueError("the config is not a YAML mapping of settings")
 
-    def schema(group: str, registry: dict, default: str | None = None) -> type:
+    def registered(group: str, registry: dict, default: str | None = None) -> Any:
         name = raw.get(group, {}).get("name", default) if default else raw[group].name
         if name not in registry:
             raise ValueError(f"the config's {group}.name={name!r} is unknown: {group} is one of "
                              f"{', '.join(registry)}.")
         return registry[name]
 
-    agent_schema = schema("agent", AGENT_SCHEMAS)
-    aux_schema = schema("aux", losses.REGISTRY)[0]
+    agent_schema = registered("agent", AGENT_SCHEMAS)
+    aux_schema = registered("aux", losses.REGISTRY)[0]
     # Runs from before meta-RL carry no belief/imagine groups: they are `none`.
-    belief_schema = schema("belief", belief.REGISTRY, "none")[0]
-    imagine_schema = schema("imagine", belief.IMAGINERS, "none")[0]
+    belief_schema = registered("belief", belief.REGISTRY, "none")[0]
+    imagine_schema = registered("imagine", belief.IMAGINERS, "none")[0]
     # From the classes, not instances: building a TrainConfig would validate the schemas' defaults together.
     typed = OmegaConf.structured(TrainConfig)
     for key, schema in (("agent", agent_schema), ("aux", aux_schema), ("task", TaskConfig), ("belief", belief_schema),
