@@ -317,9 +317,8 @@ def config_from_yaml(text: str) -> TrainConfig:
 
 def typed_config(text: str) -> DictConfig:
     """The YAML merged into its schemas (a DictConfig): keys it lacks, e.g. from an older srl, get their defaults."""
-    from omegaconf import OmegaConf
-
     import yaml
+    from omegaconf import OmegaConf
 
     from srl import belief, losses
 
