@@ -257,7 +257,8 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
     except KeyboardInterrupt:
         done = f"at frame {trainer.frame}" if trainer is not None else "before training started"
         if not (run_dir / "checkpoint.pt").exists():
-            fail(f"interrupted {done}, before the first checkpoint: rerun the command to start again.", code=130)
+            fail(f"interrupted {done}, before the first checkpoint: rerun the command (or resume={run_dir}) to "
+                 f"start again.", code=130)
         fail(f"interrupted {done}. The last checkpoint in {run_dir} is intact: continue with resume={run_dir}.",
              code=130)
     except (NonFiniteError, EnvironmentFault) as e:

@@ -13,6 +13,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -388,7 +389,18 @@ def test_ctrl_c_names_the_checkpoint_to_resume_from(tmp_path, monkeypatch, capsy
     with pytest.raises(SystemExit) as exit_info:
         cli.train(composed(), tmp_path / "r")
     err = capsys.readouterr().err
-    assert exit_info.value.code == 130 and f"continue with resume={tmp_path / 'r'}" in err, err
+    assert exit_info.value.code == 130 and "before the first checkpoint: rerun the command" in err, err
+
+    def interrupted_after_a_checkpoint(self):
+        self.start_time = time.time()  # set by train(), which save() expects to have run
+        self.save()
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Trainer, "train", interrupted_after_a_checkpoint)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.train(composed(), tmp_path / "r")
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 130 and f"intact: continue with resume={tmp_path / 'r'}" in err, err
 
 
 def test_a_signal_saves_the_current_step_then_reaches_the_earlier_handler(tmp_path, monkeypatch):
