@@ -16,7 +16,7 @@ from srl.belief import make_learner
 from srl.belief.imagine import ImaginaryTask
 from srl.config import AgentConfig, DynamicsConfig, TaskConfig
 from srl.dynamics import LatentDynamics
-from srl.losses import make_aux
+from srl.losses import check_loss, make_aux
 from srl.losses.base import AuxContext
 from srl.losses.diagnostics import latent_diagnostics
 from srl.nets import Actor, Critic, Encoder, OnlineLatent, random_shift
@@ -91,6 +91,8 @@ class DrQV2Agent:
         self.dynamics = (LatentDynamics(cfg.feature_dim, action_dim, dynamics_cfg).to(device)
                          if self.aux.uses_dynamics else None)
         self.dynamics_fraction = dynamics_cfg.batch_fraction
+        check_loss(self.aux, tuple(obs_shape), action_dim, self.online, self._encode, self.dynamics,
+                   self.seq_len, task.discount)
 
         self.encoder_opt = make_adam(self.encoder.parameters(), cfg.lr)
         self.actor_opt = make_adam(self.actor.parameters(), cfg.lr)

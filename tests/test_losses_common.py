@@ -132,3 +132,43 @@ def test_a_loss_without_forward_is_refused_when_built():
 
     with pytest.raises(TypeError, match="forward"):
         NoForward(AuxConfig(), 50, 6, nn.Identity())
+
+
+class NextLatentCosine(AuxLoss):
+    """Reads obs_{t+1}, so it must declare seq_obs = 1; the tests below leave that out or break the return."""
+
+    def forward(self, ctx):
+        target = ctx.encode(ctx.seq_next_obs[:, 0])
+        loss = (1 - torch.cosine_similarity(ctx.z, target, dim=-1)).mean()
+        return loss, {"loss": loss.item()}
+
+
+class Undeclared(NextLatentCosine):
+    pass
+
+
+class Declared(NextLatentCosine):
+    seq_obs = 1
+
+
+class NotScalar(Declared):
+    def forward(self, ctx):
+        return super().forward(ctx)[0].expand(3), {}
+
+
+@pytest.mark.parametrize("loss_cls, message", [
+    (Undeclared, r"aux loss Undeclared fails on a toy batch of what it declares \(seq_len 0, seq_obs 0, "
+                 r"uses_dynamics False\): TypeError: 'NoneType' object is not subscriptable"),
+    (NotScalar, r"aux loss NotScalar: forward\(\) must return \(a scalar loss tensor, metrics\)")])
+def test_a_loss_breaking_its_contract_is_named_when_the_agent_is_built(monkeypatch, loss_cls, message):
+    from srl.agent import DrQV2Agent
+    from srl.config import AgentConfig, DynamicsConfig, TaskConfig
+
+    def build(cls):
+        monkeypatch.setitem(REGISTRY, "none", (AuxConfig, cls))
+        return DrQV2Agent((9, 16, 16), 2, AgentConfig(feature_dim=4, hidden_dim=8), AuxConfig(),
+                          TaskConfig(name="dmc/test"), DynamicsConfig(), torch.device("cpu"))
+
+    assert type(build(Declared).aux) is Declared
+    with pytest.raises(ValueError, match=message):
+        build(loss_cls)

@@ -8,7 +8,7 @@ from torch import nn
 
 from srl.config import group_config
 
-from srl.losses.base import AuxConfig, AuxContext, AuxLoss
+from srl.losses.base import AuxConfig, AuxContext, AuxLoss, check_loss
 from srl.losses.dbc import DBCConfig, DBCLoss
 from srl.losses.diagnostics import latent_diagnostics
 from srl.losses.mico import MICoConfig, MICoLoss
@@ -31,4 +31,4 @@ def make_aux(cfg: Any, latent_dim: int, action_dim: int, online: nn.Module) -> A
     return loss_cls(cfg, latent_dim, action_dim, online)
 
 
-__all__ = ["REGISTRY", "AuxConfig", "AuxContext", "AuxLoss", "latent_diagnostics", "make_aux"]
+__all__ = ["REGISTRY", "AuxConfig", "AuxContext", "AuxLoss", "check_loss", "latent_diagnostics", "make_aux"]

@@ -85,6 +85,34 @@ class EmaTarget(nn.Module):
             target.lerp_(source, self.tau)
 
 
+def check_loss(loss: AuxLoss, obs_shape: tuple[int, ...], action_dim: int, online: nn.Module,
+               encode: Callable[[Tensor], Tensor], dynamics: LatentDynamics | None, seq_len: int,
+               gamma: float) -> None:
+    """Run a loss on a toy batch of what the agent gives it (seq_len, the loss's seq_obs and dynamics) when the agent is
+    built, so that a loss reading what it does not declare is named before any frame is collected."""
+    B, T, seq_obs = 4, seq_len, loss.seq_obs
+    device = next(online.parameters()).device
+    obs = torch.zeros((B, *obs_shape), dtype=torch.uint8, device=device)
+    seq_reward = torch.zeros(B, T, device=device) if T else None
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):  # the run's draws stay as they were
+        z = online(obs).float()
+        ctx = AuxContext(
+            z=z, z_bar=z.detach(), obs=obs, action=torch.zeros(B, action_dim, device=device),
+            reward=seq_reward[:, :1] if T else None, seq_action=torch.zeros(B, T, action_dim, device=device) if T else None,
+            seq_reward=seq_reward, seq_mask=torch.ones(B, T, device=device) if T else None,
+            seq_next_obs=obs.unsqueeze(1).expand(B, seq_obs, *obs_shape) if seq_obs else None,
+            encode=encode, dynamics=dynamics, gamma=gamma)
+        try:
+            value, _ = loss(ctx)
+        except Exception as e:
+            raise ValueError(
+                f"aux loss {type(loss).__name__} fails on a toy batch of what it declares (seq_len {loss.seq_len}, "
+                f"seq_obs {seq_obs}, uses_dynamics {loss.uses_dynamics}): {type(e).__name__}: {e}. A loss gets only "
+                f"what it declares (AuxContext in srl/losses/base.py).") from e
+    if not (isinstance(value, Tensor) and value.ndim == 0):
+        raise ValueError(f"aux loss {type(loss).__name__}: forward() must return (a scalar loss tensor, metrics).")
+
+
 def scalars(**values: Tensor) -> dict[str, float]:
     """Detached 0-d tensors to floats with one device sync instead of one per metric."""
     return dict(zip(values, torch.stack([v.detach().float() for v in values.values()]).tolist()))
