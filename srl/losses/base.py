@@ -98,8 +98,9 @@ def check_loss(loss: AuxLoss, obs_shape: tuple[int, ...], action_dim: int, onlin
         z = online(obs).float()
         ctx = AuxContext(
             z=z, z_bar=z.detach(), obs=obs, action=torch.zeros(B, action_dim, device=device),
-            reward=seq_reward[:, :1] if T else None, seq_action=torch.zeros(B, T, action_dim, device=device) if T else None,
-            seq_reward=seq_reward, seq_mask=torch.ones(B, T, device=device) if T else None,
+            reward=seq_reward[:, :1] if T else None, seq_reward=seq_reward,
+            seq_action=torch.zeros(B, T, action_dim, device=device) if T else None,
+            seq_mask=torch.ones(B, T, device=device) if T else None,
             seq_next_obs=obs.unsqueeze(1).expand(B, seq_obs, *obs_shape) if seq_obs else None,
             encode=encode, dynamics=dynamics, gamma=gamma)
         try:
