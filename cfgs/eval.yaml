@@ -25,7 +25,8 @@ hydra:
   help:
     template: |
       python eval.py checkpoint=<run_dir>/checkpoint.pt [key=value ...]: evaluate a checkpoint (README.md,
-      Evaluation). It takes no config groups: the agent, loss, belief and task come from the checkpoint.
+      Evaluation). It takes no config groups: the agent, loss and belief come from the checkpoint, and so does
+      the task unless task= names another.
 
       == Config ==
       $CONFIG

@@ -72,10 +72,11 @@ def _with_resume_overrides(text: str, cfg: DictConfig) -> str:
 
     if not HydraConfig.initialized():
         return text
-    given = [key for key in RESUME_OVERRIDES if key in {o.partition("=")[0] for o in HydraConfig.get().overrides.task}]
+    overridden = {o.partition("=")[0] for o in HydraConfig.get().overrides.task}
+    given = [key for key in RESUME_OVERRIDES if key in overridden]
     if not given:
         return text
-    stored = typed_config(text)  # validates (a hand-edited file may not even parse); the text is kept as it is
+    stored = typed_config(text)  # parses it (a hand-edited file may not); config_from_yaml validates it later
     changes = {key: cfg[key] for key in given if stored[key] != cfg[key]}
     if not changes:
         return text
@@ -98,6 +99,7 @@ def _task_choices(args: list[str]) -> list[str]:
 
 
 def fail(message: str, code: int = 2) -> NoReturn:
+    """Print `error: message` (one paragraph naming the problem and the fix) and exit with `code`."""
     print(f"error: {message}", file=sys.stderr)
     raise SystemExit(code)
 
@@ -114,21 +116,21 @@ def _diff(a: dict, b: dict, prefix: str = "") -> list[str]:
     return out
 
 
-def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[object, str]:
+def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[TrainConfig, str]:
     """The validated config and its YAML: a new run's, or the stored one of the run being resumed."""
-    from srl.config import config_from_yaml, typed_config
+    from srl.config import RESUME_OVERRIDES, config_from_yaml, typed_config
 
     stored = run_dir / "config.yaml"
     composed = OmegaConf.to_yaml(cfg, resolve=True)
     if cfg.resume is not None and not stored.is_file():
         raise UserError(f"resume={cfg.resume}: no config.yaml there, so it is not an srl run directory.")
     text = stored.read_text() if stored.is_file() else composed
-    if not stored.is_file():
-        check_chosen_names(cfg)
     try:
-        if cfg.resume is not None:
+        if not stored.is_file():
+            _check_chosen_names(cfg)
+        elif cfg.resume is not None:
             text = _with_resume_overrides(text, cfg)
-        if cfg.resume is None and stored.is_file():
+        else:
             # Both with their schema defaults filled in: a key added to srl since the run started is no change.
             old = OmegaConf.to_container(typed_config(text))
             new = OmegaConf.to_container(typed_config(composed))
@@ -137,13 +139,12 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[object, str]:
             if changed:
                 raise UserError(f"{run_dir} already holds a run with a different config ({'; '.join(changed)}). "
                                 f"Choose a new run directory, or resume it unchanged with resume={run_dir} (which "
-                                f"may also set device= and num_train_frames=).")
+                                f"may also set {' and '.join(key + '=' for key in RESUME_OVERRIDES)}).")
         config = config_from_yaml(text)
         check_device(config.device)
         if config.is_meta:
-            from srl.tasks import make_family
-
             from srl.belief import make_learner
+            from srl.tasks import make_family
 
             # Fail before anything runs: meta-RL needs a task family, and the imaginer must suit the head.
             make_family(config.task.name, config.seed)
@@ -160,23 +161,23 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[object, str]:
         raise UserError(source + str(e).strip()) from e
 
 
-def check_chosen_names(cfg: DictConfig) -> None:
+def _check_chosen_names(cfg: DictConfig) -> None:
     """Refuse `aux.name=dbc` (and the like): it renames the chosen option, whose other keys stay, instead of
     choosing another; only `aux=dbc` does that."""
     from hydra.core.hydra_config import HydraConfig
 
-    if not HydraConfig.initialized():
-        return
     from srl.envs.registry import canonical
 
+    if not HydraConfig.initialized():
+        return
     choices = dict(HydraConfig.get().runtime.choices)
     if choices.get("task"):
         choices["task"] = canonical(choices["task"])  # an alias (dmc/ball_in_cup_catch) names its task's preset
     for group in ("agent", "aux", "belief", "imagine", "task"):
         name = cfg[group].name
         if choices.get(group) not in (None, name):
-            raise UserError(f"{group}.name={name} renames {group}={choices[group]} (its other keys stay) but does not "
-                            f"choose another {group}: use {group}={name}.")
+            raise ValueError(f"{group}.name={name} renames {group}={choices[group]} (its other keys stay) but does not "
+                             f"choose another {group}: use {group}={name}.")
 
 
 def check_device(name: str) -> None:
@@ -214,12 +215,14 @@ def lock_run_dir(run_dir: Path) -> int:
 
 
 def train(cfg: DictConfig, run_dir: Path) -> None:
+    """Train in run_dir (a new run, a rerun or a resume); every failure exits with one paragraph and the fix."""
     from srl.agent import NonFiniteError
     from srl.checkpoint import CheckpointError, atomic_write_text
     from srl.envs.registry import needs_gl
     from srl.envs.rendering import RenderBackendError, setup_gl
     from srl.signals import Stopped
-    from srl.trainer import EnvironmentFault, Trainer  # mujoco is imported later, by the suite modules
+    from srl.config import RESUME_OVERRIDES
+    from srl.trainer import CHECKPOINT, PREVIOUS_CHECKPOINT, EnvironmentFault, Trainer  # mujoco: later, by the suites
 
     existed = (run_dir / "config.yaml").exists()
     trainer = lock = None
@@ -230,10 +233,11 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
             setup_gl(config.render.backend)
         if not existed:
             atomic_write_text(run_dir / "config.yaml", text)
-        elif text != (run_dir / "config.yaml").read_text():  # resume= with device= or num_train_frames=
+        elif text != (old := (run_dir / "config.yaml").read_text()):  # resume= with RESUME_OVERRIDES
+            was, now = OmegaConf.create(old), OmegaConf.create(text)
+            changed = ", ".join(f"{key}={now[key]}" for key in RESUME_OVERRIDES if was.get(key) != now.get(key))
             atomic_write_text(run_dir / "config.yaml", text)
-            print(f"note: {run_dir / 'config.yaml'} now records the device and num_train_frames given with resume=.",
-                  file=sys.stderr)
+            print(f"note: {run_dir / 'config.yaml'} now records {changed}, given with resume=.", file=sys.stderr)
         try:
             trainer = Trainer(config, run_dir, text)
         except BaseException as e:
@@ -256,9 +260,10 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
              f"unfinished episode is dropped): continue with resume={run_dir}.", code=128 + e.signum)
     except KeyboardInterrupt:
         done = f"at frame {trainer.frame}" if trainer is not None else "before training started"
-        if not (run_dir / "checkpoint.pt").exists():
-            fail(f"interrupted {done}, before the first checkpoint: rerun the command (or resume={run_dir}) to "
-                 f"start again.", code=130)
+        if not any((run_dir / name).exists() for name in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
+            again = f" (or resume={run_dir})" if (run_dir / "config.yaml").exists() else ""
+            fail(f"interrupted {done}, before the first checkpoint: rerun the command{again} to start again.",
+                 code=130)
         fail(f"interrupted {done}. The last checkpoint in {run_dir} is intact: continue with resume={run_dir}.",
              code=130)
     except (NonFiniteError, EnvironmentFault) as e:
@@ -279,6 +284,7 @@ def evaluate(cfg: DictConfig) -> dict:
     from srl.checkpoint import CheckpointError, atomic_write_text, load_checkpoint
     from srl.config import EvalConfig, config_from_yaml
     from srl.envs.registry import needs_gl
+    from srl.trainer import check_payload
     from srl.envs.rendering import RenderBackendError, setup_gl
 
     try:
@@ -289,13 +295,14 @@ def evaluate(cfg: DictConfig) -> dict:
     out = Path(cfg.out) if cfg.out is not None else path.parent / "eval.json"
     # Before any episode runs, so that no evaluation is lost to where its results go (a missing checkpoint's own
     # directory is load_checkpoint's to report).
-    if (cfg.out is not None or path.parent.is_dir()) and (out.is_dir() or not out.parent.is_dir()):
+    if out.is_dir() or (cfg.out is not None and not out.parent.is_dir()):
         fail(f"out={out} is a directory or in one that does not exist: pass out=<existing dir>/<name>.json.")
     if out.parent.is_dir() and not os.access(out.parent, os.W_OK):
         fail(f"{out.parent} is not writable, so the summary{' and video' if cfg.video else ''} could not be saved "
              f"there: pass out=<writable dir>/<name>.json.")
     try:
         payload = load_checkpoint(path)
+        check_payload(payload, path)
         train_cfg = config_from_yaml(payload["config"])
         if cfg.task is not None and cfg.task != train_cfg.task.name:
             from srl.config import TaskConfig
@@ -337,12 +344,11 @@ def evaluate(cfg: DictConfig) -> dict:
                       {"checkpoint": str(path), "task": task.name, "frame": payload["frame"]})
             summary["viz"] = str(path.parent / "viz")
         env.close()
-    except KeyError as e:  # a payload key: the registries' lookups raise ValueErrors that name the config
-        fail(f"checkpoint {path} has no {e} entry: it was not written by srl, or it is damaged.")
     except (CheckpointError, ValueError, RenderBackendError) as e:
         fail(str(e))
     except OSError as e:  # e.g. the disk filled while the video was written
-        fail(f"evaluation stopped: {e}. Files written before it are intact.", code=1)
+        fail(f"evaluation stopped: {e}. Files written before it are intact; free space, or pass "
+             f"out=<dir with space>/<name>.json.", code=1)
     summary = {"checkpoint": str(path), "task": train_cfg.task.name, "frame": payload["frame"], "policy": cfg.policy,
                "seed": cfg.seed, **summary}
     text = json.dumps(summary, indent=2)

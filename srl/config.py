@@ -260,6 +260,11 @@ class TrainConfig:
     def frames(self) -> int:
         return self.num_train_frames or self.task.num_train_frames
 
+    @property
+    def checkpoint_every_steps(self) -> int:
+        # At least one step: an interval shorter than action_repeat frames would be 0 steps.
+        return max(self.checkpoint_every_frames // self.task.action_repeat, 1)
+
 
 AGENT_SCHEMAS: dict[str, type] = {"drqv2": AgentConfig, "drm": DrMConfig}
 RESUME_OVERRIDES = ("device", "num_train_frames")  # what `resume=` may change: where the run goes on, how long
@@ -325,12 +330,13 @@ def typed_config(text: str) -> DictConfig:
     try:
         raw = OmegaConf.create(text)
     except yaml.YAMLError as e:
-        raise ValueError(f"the config is not valid YAML ({' '.join(str(e).split())})") from e
+        raise ValueError(f"the config is not valid YAML ({' '.join(str(e).split())}): fix the file or start a new "
+                         f"run directory") from e
     if not isinstance(raw, DictConfig):
-        raise ValueError("the config is not a YAML mapping of settings")
+        raise ValueError("the config is not a YAML mapping of settings: fix the file or start a new run directory")
 
     def registered(group: str, registry: dict, default: str | None = None) -> Any:
-        name = raw.get(group, {}).get("name", default) if default else raw[group].name
+        name = raw.get(group, {}).get("name", default)  # None when absent: reported below with the choices
         if name not in registry:
             raise ValueError(f"the config's {group}.name={name!r} is unknown: {group} is one of "
                              f"{', '.join(registry)}.")

@@ -143,8 +143,8 @@ class DrMAgent(DrQV2Agent):
 
     def perturb(self, alpha: float) -> None:
         """Shrink the Linear layers of actor, critic (+ target) and V toward a fresh init; reset their Adam state
-        and the encoder's (its convolutions are kept, as in DrM's code). The aux loss and the dynamics model, which
-        DrM does not have, keep their weights and Adam state: they follow the shrunken trunk's z by their updates."""
+        and the encoder's (its convolutions are kept, as in DrM's code)."""
+        # The aux loss and the dynamics model, which DrM lacks, keep weights and Adam state: their updates follow z.
         perturb_(self.actor, fresh_linear_init(self.actor), alpha)
         # One fresh draw for critic and target: the target stays a lagged copy (its gap to the critic scales by α).
         fresh = fresh_linear_init(self.critic)

@@ -68,6 +68,17 @@ def meta_eval_columns(summary: dict, rollouts: int) -> dict[str, float]:
     return row
 
 
+PAYLOAD_KEYS = ("agent", "step", "episode", "frame", "config", "obs_shape", "action_dim", "task")
+
+
+def check_payload(payload: dict, path: Path) -> None:
+    """Refuse a plain-data file that lacks what srl's checkpoints hold (before any key of it is read)."""
+    missing = [key for key in PAYLOAD_KEYS if key not in payload]
+    if missing:
+        raise CheckpointError(f"checkpoint {path} lacks {', '.join(missing)}: it was not written by srl, or it is "
+                              f"damaged. Use an earlier checkpoint or start a new run directory.")
+
+
 def check_compatible(payload: dict, obs_shape: tuple[int, ...], action_dim: int, path: Path,
                      resuming: bool = False) -> None:
     """Refuse a checkpoint made for another observation or action shape, naming the mismatch and the fix."""
@@ -80,12 +91,12 @@ def check_compatible(payload: dict, obs_shape: tuple[int, ...], action_dim: int,
                               f"but this task has observations {tuple(obs_shape)} and {action_dim}-d actions. {fix}")
 
 
-def config_changes(checkpoint_yaml: str, run_yaml: str) -> list[str]:
-    """'key: value (checkpoint) vs value (run)' for every setting that differs, resume aside."""
+def config_changes(checkpoint_yaml: str, run_yaml: str, ignore: tuple[str, ...] = ("resume",)) -> list[str]:
+    """'key: value (checkpoint) vs value (run)' for every setting that differs, the `ignore` keys aside."""
     saved = _flatten(OmegaConf.to_container(OmegaConf.create(checkpoint_yaml)))
     now = _flatten(OmegaConf.to_container(OmegaConf.create(run_yaml)))
     return [f"{k}: {saved.get(k)!r} (checkpoint) vs {now.get(k)!r} (run)"
-            for k in sorted(set(saved) | set(now)) if k != "resume" and saved.get(k) != now.get(k)]
+            for k in sorted(set(saved) | set(now)) if k not in ignore and saved.get(k) != now.get(k)]
 
 
 def _flatten(tree: dict, prefix: str = "") -> dict[str, object]:
@@ -228,9 +239,9 @@ class Trainer:
                 if name == CHECKPOINT:
                     print(f"warning: {e} Trying the previous checkpoint.", file=sys.stderr)
                 continue
+            check_payload(payload, path)
             check_compatible(payload, self.obs_shape, self.action_dim, path, resuming=True)
-            changed = [change for change in config_changes(payload.get("config", "{}"), self.config_yaml)
-                       if change.partition(":")[0] not in RESUME_OVERRIDES]
+            changed = config_changes(payload["config"], self.config_yaml, ignore=("resume", *RESUME_OVERRIDES))
             if changed:  # e.g. a checkpoint copied in from another run: the run's own config.yaml is followed
                 print(f"warning: {path} was saved under another config than {self.run_dir / 'config.yaml'} "
                       f"({'; '.join(changed[:6])}); resuming with config.yaml.", file=sys.stderr)
@@ -250,7 +261,7 @@ class Trainer:
         with open(log, newline="") as f:
             frames = [int(float(row["frame"])) for row in csv.DictReader(f)]
         repeat = self.cfg.task.action_repeat
-        first_save = min(max(self.cfg.checkpoint_every_frames // repeat, 1) * repeat, self.cfg.frames)
+        first_save = min(self.cfg.checkpoint_every_steps * repeat, self.cfg.frames)
         # The first save follows the (meta-)episode that ends at or after first_save, before the next one starts.
         if sum(frame >= first_save for frame in frames) > max(self.cfg.meta.rollouts, 1):
             raise CheckpointError(
@@ -332,7 +343,7 @@ class Trainer:
         seed_steps = cfg.agent.num_seed_frames // repeat
         # At least one step: an interval shorter than action_repeat frames would be 0 steps (ZeroDivisionError).
         eval_every = max(cfg.eval_every_frames // repeat, 1)
-        ckpt_every = max(cfg.checkpoint_every_frames // repeat, 1)
+        ckpt_every = cfg.checkpoint_every_steps
         self.start_time = time.time()
         if self.frame >= total_frames:
             tqdm.write(f"run {self.run_dir} is already complete ({self.frame} frames); nothing to do.")

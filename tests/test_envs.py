@@ -73,7 +73,7 @@ def test_mujoco_gl_values_mujoco_does_not_know_or_that_contradict_render_backend
     monkeypatch.setenv("MUJOCO_GL", "glfw")
     for display in ("DISPLAY", "WAYLAND_DISPLAY"):
         monkeypatch.delenv(display, raising=False)
-    with pytest.raises(RenderBackendError, match="MUJOCO_GL=glfw .* needs a display, but DISPLAY is unset"):
+    with pytest.raises(RenderBackendError, match="needs a display, but neither DISPLAY nor WAYLAND_DISPLAY is set"):
         setup_gl()
     monkeypatch.setenv("DISPLAY", ":0")
     assert setup_gl() == "glfw"

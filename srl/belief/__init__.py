@@ -11,8 +11,8 @@ from srl.belief.decoder import RewardDecoder
 from srl.belief.gmm import GMMBelief, GMMConfig
 from srl.belief.gru import GRUBelief, GRUConfig
 from srl.belief.imagine import ImagineConfig, Imaginer, imaginary_rewards
-from srl.belief.learner import BeliefLearner, PolicyContext
 from srl.belief.ldm import LDMConfig, LDMImaginer
+from srl.belief.learner import BeliefLearner, PolicyContext
 from srl.belief.normalize import RunningNorm
 from srl.belief.sdvt import SDVTImaginer
 from srl.belief.set import SetBelief
@@ -50,8 +50,9 @@ def make_imaginer(cfg: Any, head: BeliefHead | None) -> Imaginer | None:
     if imaginer_cls is None:
         return None
     if head is None:
-        heads = "|".join(name for name, (_, head) in REGISTRY.items() if head is not None)
-        raise ValueError(f"imagine={cfg.name} needs a belief head: set belief={heads}")
+        heads = "|".join(name for name, (_, cls) in REGISTRY.items() if cls is not None)
+        raise ValueError(f"imagine={cfg.name} needs a belief head with a reward decoder: set belief={heads} "
+                         f"(with belief.decoder=true)")
     return imaginer_cls(cfg, head)
 
 

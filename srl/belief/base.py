@@ -1,4 +1,5 @@
-"""The interface every belief head implements (config schema, transition sequences, the ELBO template).
+"""The interface every belief head implements (config schema, transition sequences, the ELBO template) and the
+contract check run on a head when it is built.
 
 Shapes: B meta-episodes, L steps (N rollouts × H, right-padded), D latent, A action, d belief dims, P prefixes.
 Prefix index t ∈ 0..L is the belief after t transitions; 0 is the prior.
@@ -168,11 +169,12 @@ def check_head(head: BeliefHead, latent_dim: int, action_dim: int) -> None:
                              f"expected (B, L+1, d) = {(B, L + 1, d)}: states() holds L+1 prefixes, index 0 the prior")
         state = head.init(B)
         for t in range(L):
-            state, (step_mu, _) = head.step(state, seq.z[:, t], seq.action[:, t], seq.reward[:, t], seq.z_next[:, t],
-                                            mask[:, t])
-            if not torch.allclose(step_mu, mu[:, t + 1], rtol=1e-4, atol=1e-4):
+            state, stepped = head.step(state, seq.z[:, t], seq.action[:, t], seq.reward[:, t], seq.z_next[:, t],
+                                       mask[:, t])
+            if not all(torch.allclose(a, b[:, t + 1], rtol=1e-4, atol=1e-4) for a, b in zip(stepped, (mu, logvar))):
                 raise ValueError(f"belief head {name}: step() after {t + 1} transitions does not give forward()'s "
                                  f"belief at prefix {t + 1}; the two must agree (padded steps keep the belief)")
         width = head.policy_input((mu, logvar)).shape[-1]
         if width != head.out_dim:
-            raise ValueError(f"belief head {name}: policy_input() is {width} wide but out_dim says {head.out_dim}")
+            raise ValueError(f"belief head {name}: policy_input() is {width} wide but out_dim says {head.out_dim}: "
+                             f"override the two together")

@@ -68,8 +68,8 @@ class GMMBelief(RecurrentBelief):
         mu, logvar = self.z_head(torch.cat([h, y], -1)).chunk(2, -1)
         return mu, logvar
 
-    def _belief(self, h: Tensor) -> Belief:
-        return self._z(h, self.y_logits(h).softmax(-1))
+    def belief(self, state: Tensor) -> Belief:
+        return self._z(state, self.y_logits(state).softmax(-1))
 
     def elbo_terms(self, states: Tensor, prefix: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
         h = at_prefix(states, prefix)  # (B, P, H)

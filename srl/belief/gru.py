@@ -58,25 +58,19 @@ class TransitionGRU(nn.Module):
 
 
 class RecurrentBelief(BeliefHead):
-    """A belief read from the GRU summary h_t by `_belief(h)` (gru reads a Gaussian, gmm a mixture)."""
+    """A belief read from the GRU summary h_t by `belief(h)` (gru reads a Gaussian, gmm a mixture)."""
 
     def __init__(self, cfg: GRUConfig, latent_dim: int, action_dim: int, p_drop: float) -> None:
         super().__init__(cfg, latent_dim, action_dim, p_drop)
         self.rnn = TransitionGRU(latent_dim, action_dim, cfg.embed_dim, cfg.hidden_dim)
 
-    def _belief(self, h: Tensor) -> Belief:
-        raise NotImplementedError
-
     def init(self, batch: int, device: torch.device | str = "cpu") -> Tensor:
         return self.rnn.init(batch, device)
-
-    def belief(self, state: Tensor) -> Belief:
-        return self._belief(state)
 
     def step(self, state: Tensor, z: Tensor, action: Tensor, reward: Tensor, z_next: Tensor,
              mask: Tensor | None = None) -> tuple[Tensor, Belief]:
         state = self.rnn.step(state, action, reward, z_next, mask)
-        return state, self._belief(state)
+        return state, self.belief(state)
 
     def states(self, seq: Transitions, mask: Tensor) -> Tensor:
         return self.rnn(seq, mask)
@@ -89,8 +83,8 @@ class GRUBelief(RecurrentBelief):
         super().__init__(cfg, latent_dim, action_dim, p_drop)
         self.head = nn.Linear(cfg.hidden_dim, 2 * cfg.dim)
 
-    def _belief(self, h: Tensor) -> Belief:
-        mu, logvar = self.head(h).chunk(2, -1)
+    def belief(self, state: Tensor) -> Belief:
+        mu, logvar = self.head(state).chunk(2, -1)
         return mu, logvar
 
     def elbo_terms(self, states: Tensor, prefix: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:

@@ -10,13 +10,13 @@ an imaginary task (task id IMAGINARY_TASK, imagine.collect): the policy learns f
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from srl.belief.base import BeliefHead, Transitions
+from srl.belief.base import BeliefHead, HeadState, Transitions
 from srl.belief.imagine import IMAGINARY_TASK, ImaginaryTask, Imaginer
 from srl.belief.normalize import RunningNorm
 
@@ -57,20 +57,21 @@ class BeliefLearner(nn.Module):
 
     # ---------------------------------------------------------------- acting
     @torch.no_grad()
-    def reset(self, device: torch.device) -> tuple[Any, Tensor]:
-        """A fresh meta-episode: (state, context (1, 2d) of the prior)."""
+    def reset(self, device: torch.device) -> tuple[HeadState, Tensor]:
+        """A fresh meta-episode: (state, context (1, out_dim) of the prior)."""
         state = self.head.init(1, device)
         return state, self._context(self.head.belief(state))
 
     @torch.no_grad()
-    def observe(self, state: Any, z: Tensor, action: Tensor, reward: float, z_next: Tensor) -> tuple[Any, Tensor]:
-        """One real transition (z (1, D), action (1, A)) -> (state, context (1, 2d))."""
+    def observe(self, state: HeadState, z: Tensor, action: Tensor, reward: float,
+                z_next: Tensor) -> tuple[HeadState, Tensor]:
+        """One real transition (z (1, D), action (1, A)) -> (state, context (1, out_dim))."""
         reward_t = torch.full((1, 1), float(reward), device=z.device)
         state, belief = self.head.step(state, z, action, reward_t, z_next)
         return state, self._context(belief)
 
     def _context(self, belief: tuple[Tensor, Tensor]) -> Tensor:
-        return self.norm(torch.cat(belief, -1))
+        return self.norm(self.head.policy_input(belief))
 
     # ---------------------------------------------------------------- training
     def policy_context(self, batch: dict[str, Tensor], encode: Callable[[Tensor], Tensor]) -> PolicyContext:
@@ -110,7 +111,7 @@ class BeliefLearner(nn.Module):
                 metrics["imaginary_reward"] = imaginary_reward.sum() / mask[metas].sum().clamp(min=1)
         return PolicyContext(context, next_context, reward, loss, metrics)
 
-    def _head_loss(self, seq: Transitions, mask: Tensor, states: Any,
+    def _head_loss(self, seq: Transitions, mask: Tensor, states: HeadState,
                    real: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """The head's loss on the real meta-episodes (real (M,)): imaginary ones train the policy only."""
         if bool(real.all()):

@@ -94,9 +94,9 @@ def setup_gl(backend: str = "auto") -> str:
             raise RenderBackendError(f"render.backend={backend} asks for {backend}, but MUJOCO_GL={chosen} is set and "
                                      f"mujoco obeys it. Unset MUJOCO_GL, or use render.backend=auto or {chosen}.")
         if chosen == "glfw" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-            raise RenderBackendError("MUJOCO_GL=glfw renders through a window and needs a display, but DISPLAY is "
-                                     "unset. On a headless machine set MUJOCO_GL=egl or osmesa, or unset it to let "
-                                     "srl choose.")
+            raise RenderBackendError("MUJOCO_GL=glfw renders through a window and needs a display, but neither "
+                                     "DISPLAY nor WAYLAND_DISPLAY is set. On a headless machine set MUJOCO_GL=egl "
+                                     "or osmesa, or unset it to let srl choose.")
         os.environ.setdefault("PYOPENGL_PLATFORM", chosen)
         return chosen
     if "mujoco" in sys.modules:

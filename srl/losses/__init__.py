@@ -7,7 +7,6 @@ from typing import Any
 from torch import nn
 
 from srl.config import group_config
-
 from srl.losses.base import AuxConfig, AuxContext, AuxLoss, check_loss
 from srl.losses.dbc import DBCConfig, DBCLoss
 from srl.losses.diagnostics import latent_diagnostics
