@@ -211,6 +211,8 @@ def lock_run_dir(run_dir: Path) -> int:
         os.close(fd)
         raise UserError(f"another train.py is running in {run_dir} (it holds the directory's lock). Wait for it to "
                         f"end or stop it, then resume with resume={run_dir}.") from None
+    except OSError:  # a filesystem without flock (some network mounts): the run goes on unguarded
+        pass
     return fd
 
 

@@ -259,6 +259,19 @@ def test_a_second_trainer_in_a_run_directory_is_refused(trained_run, tmp_path):
     assert {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()} == before
 
 
+def test_a_filesystem_without_flock_runs_unguarded(tmp_path, monkeypatch):
+    import errno
+    import fcntl
+
+    from srl import cli
+
+    def no_locks(fd, operation):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    os.close(cli.lock_run_dir(tmp_path))  # no error: the run goes on
+
+
 @pytest.mark.parametrize("edit, message", [("seed: [", "is not valid YAML"),
                                            ("aux:\n  name: srl2", "aux.name='srl2' is unknown: aux is one of none")])
 def test_a_hand_edited_config_yaml_that_breaks_is_named(trained_run, tmp_path, edit, message):
