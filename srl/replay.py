@@ -317,10 +317,12 @@ class ReplayBuffer:
                 j1 = min(total, j0 + window) if window else total
                 lo = j0 + (burn_in if j0 > 0 else 0)
                 hi = j1 if j1 == total else max(j1 - self.nstep + 1, lo + 1)
-                first, last = trans_frame[j0], trans_frame[j1 - 1] + 1  # frames the window's transitions touch
+                # Frames the window's transitions touch, and the one after them: the meta-episode's next z_t when the
+                # window is cut (the next rollout's first frame where it ends a rollout), else the last frame.
+                first, last = trans_frame[j0], trans_frame[j1] if j1 < total else trans_frame[j1 - 1] + 1
                 rows.append((frame_episode[first:last + 1], frame_pos[first:last + 1],
                              frame_episode[trans_frame[j0:j1]], frame_pos[trans_frame[j0:j1]],
-                             trans_frame[j0:j1] - first, lo - j0, hi - j0))
+                             trans_frame[j0:j1] - first, lo - j0, hi - j0, last - first, j1 < total))
             num_frames = max(len(r[0]) for r in rows)
             width = max(len(r[2]) for r in rows)
             pad = lambda x, n: np.concatenate([x, np.repeat(x[-1:], n - len(x))])  # noqa: E731
@@ -348,8 +350,10 @@ class ReplayBuffer:
             # Sequences (seq_*) never cross a rollout; with bamdp the n-step target does (VariBAD's BA-MDP).
             batch, steps, weight = self._transitions(trans_episode[row, prefix], trans_pos[row, prefix], not bamdp)
             if bamdp:
-                steps, weight = self._bamdp_nstep(batch, row, prefix, sizes, trans_episode, trans_pos, trans_slot,
-                                                  meta_z, frame_start, frame_pos)
+                end_frame = np.array([r[7] for r in rows])  # (M,)
+                cut = np.array([r[8] for r in rows])
+                steps, weight = self._bamdp_nstep(batch, row, prefix, sizes, cut, end_frame, trans_episode, trans_pos,
+                                                  trans_slot, meta_z, frame_start, frame_pos)
             batch.update(batch_meta)
             batch.update(meta_row=row, prefix=prefix, next_prefix=prefix + steps,
                          nstep_index=np.minimum(prefix[:, None] + np.arange(self.nstep), sizes[row, None] - 1),
@@ -357,10 +361,12 @@ class ReplayBuffer:
         return batch
 
     def _bamdp_nstep(self, batch: dict[str, np.ndarray], row: np.ndarray, prefix: np.ndarray, sizes: np.ndarray,
-                     trans_episode: np.ndarray, trans_pos: np.ndarray, trans_slot: np.ndarray, meta_z: np.ndarray,
-                     frame_start: np.ndarray, frame_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                     cut: np.ndarray, end_frame: np.ndarray, trans_episode: np.ndarray, trans_pos: np.ndarray,
+                     trans_slot: np.ndarray, meta_z: np.ndarray, frame_start: np.ndarray,
+                     frame_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """reward, discount and next_obs of `batch` over transitions prefix..prefix+n-1 of the meta-episode windows
-        (rows of the (M, W) tables); returns (steps used, weight (B, n)) as _transitions does."""
+        (rows of the (M, W) tables; `cut` (M,) windows that stop before their meta-episode, `end_frame` (M,) the frame
+        after a window's transitions); returns (steps used, weight (B, n)) as _transitions does."""
         size = sizes[row, None]  # (B, 1)
         j = prefix[:, None] + np.arange(self.nstep)  # (B, n) transitions of the window
         inside = j < size
@@ -368,12 +374,12 @@ class ReplayBuffer:
         r = row[:, None]
         slot = trans_slot[r, j]
         rollout_end = trans_pos[r, j] == self._lengths[trans_episode[r, j]] - 1
-        # A rollout's end with a next transition in the window is a reset, not an end: d = 1 there.
-        d = np.where(rollout_end & (j + 1 < size), 1.0, self._fields["discount"][slot])
+        # A rollout's end that is not the meta-episode's is a reset, not an end: d = 1 there.
+        d = np.where(rollout_end & ((j + 1 < size) | cut[r]), 1.0, self._fields["discount"][slot])
         steps, weight = self._nstep_target(batch, slot, inside, d)
         following = prefix + steps  # (B,) the transition whose z_t frame is next_obs, if the window holds it
         last = sizes[row] - 1
-        frame = np.where(following <= last, meta_z[row, np.minimum(following, last)], meta_z[row, last] + 1)
+        frame = np.where(following <= last, meta_z[row, np.minimum(following, last)], end_frame[row])
         batch["next_obs"] = self._stack(frame_start[row, frame], frame_pos[row, frame])
         return steps, weight
 

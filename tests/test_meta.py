@@ -212,6 +212,32 @@ def test_cut_windows_train_only_transitions_with_a_whole_nstep_target():
     assert batch["prefix"][~inner].max() == 5
 
 
+@pytest.mark.parametrize("nstep", [1, 2])
+@pytest.mark.parametrize("terminated", [False, True])
+def test_a_cut_window_gives_each_transition_the_target_of_its_whole_meta_episode(nstep, terminated):
+    # Rollouts of 4 and 5 steps; a window of 4 from step 0 ends exactly at rollout 0's end, which the BA-MDP target
+    # crosses: d = 1 and the next rollout's first frame, as without a window, even where the rollout terminated.
+    replay = meta_replay(nstep=nstep)
+    truth = fill(replay, [(0, 0, [4, 5])], terminated=((0, 3),) if terminated else ())
+
+    def targets(window: int, seed: int) -> dict[int, tuple]:
+        batch = replay.sample_meta(1, 256, np.random.default_rng(seed), window=window)
+        step = batch["meta_step"] - batch["prefix"]  # the window's first meta step
+        return {(int(s), int(j)): (float(batch["reward"][i, 0]), float(batch["discount"][i, 0]),
+                                   int(batch["next_obs"][i, 0, 0, 0]), int(batch["next_prefix"][i] + s))
+                for i, (s, j) in enumerate(zip(step, batch["meta_step"]))}
+
+    whole = {j: target for (_, j), target in targets(0, 0).items()}
+    assert len(whole) == 9
+    cut = {}
+    for seed in range(20):
+        cut.update(targets(4, seed))
+    assert (0, 3 - (nstep - 1)) in cut  # the window [0, 4) and its last whole target, which ends rollout 0
+    assert whole[3 - (nstep - 1)][2] == truth[(0, 4)][1]  # ... and continues into rollout 1's first frame
+    for (_, j), target in cut.items():
+        assert target == pytest.approx(whole[j]), j
+
+
 def tiny_learner(name: str = "gru", decoder: bool = True, imagine: str = "none") -> BeliefLearner:
     torch.manual_seed(0)
     cfg = {"name": name, "dim": 3, "hidden_dim": 16, "decoder": decoder, "decoder_hidden": 16}
