@@ -20,7 +20,7 @@ class TaskConfig:
     """One task of a suite, named `suite/task`, with the suite's settings (SPEC §5)."""
 
     name: str = MISSING
-    difficulty: str = "medium"  # easy | medium | hard: sets the schedule below
+    difficulty: str = "medium"  # easy | medium | hard: the DrQ-v2 group whose schedule the preset gave below
     action_repeat: int = 2
     frame_stack: int = 3
     image_size: int = 84
@@ -63,7 +63,7 @@ class TaskConfig:
 @dataclass
 class RenderConfig:
     backend: str = "auto"  # auto (EGL, then OSMesa) | egl | osmesa
-    fast: bool = False  # no shadows or reflections: ~4x cheaper on CPU, changes the observations
+    fast: bool = False  # no shadows, reflections or MSAA: ~9x the frames/s on CPU, changes the observations
 
     def __post_init__(self) -> None:
         check_value(self.backend in ("auto", "egl", "osmesa"), "render.backend", self.backend, "auto, egl or osmesa")

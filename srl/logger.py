@@ -59,16 +59,15 @@ class Logger:
     """train.csv (one row per episode), eval.csv (one per evaluation), update.csv (averaged update metrics),
     faults.csv (environment faults)."""
 
-    def __init__(self, run_dir: Path, config: dict, wandb_cfg: WandbConfig, resume_frame: int | None = None) -> None:
+    def __init__(self, run_dir: Path, config: dict, wandb_cfg: WandbConfig, resume_frame: int) -> None:
+        """Rows and events past resume_frame go; -1 (a fresh start, perhaps over a run killed before its first
+        checkpoint) drops every CSV row and TensorBoard event already here."""
         from torch.utils.tensorboard import SummaryWriter
 
         self.csv = {kind: CSVLog(run_dir / f"{kind}.csv") for kind in ("train", "eval", "update", "faults")}
-        if resume_frame is not None:
-            for log in self.csv.values():
-                log.truncate_after(resume_frame)
-        # resume_frame -1 (a fresh start over a run killed before its first checkpoint) drops every CSV row above
-        # and every TensorBoard event here.
-        self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=None if resume_frame is None else max(resume_frame, 0))
+        for log in self.csv.values():
+            log.truncate_after(resume_frame)
+        self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=max(resume_frame, 0))
         self.wandb = None
         if wandb_cfg.mode != "disabled":
             import wandb

@@ -65,6 +65,9 @@ def check_keys(args: list[str]) -> None:
         key = o.key_or_group
         if o.is_add() or o.is_delete() or o.is_force_add() or key.startswith("hydra") or o.package is not None:
             continue
+        if key == "task.difficulty":  # the schedule was read from the suite yaml when the task preset was made
+            fail("task.difficulty names the DrQ-v2 group whose schedule the task's preset holds; setting it changes "
+                 "no schedule. Set num_train_frames=... and task.stddev_init/stddev_final/stddev_duration=... instead.")
         head, _, rest = key.partition(".")
         if head not in top:
             _refuse(key, "", head, "the training config", list(top))

@@ -162,15 +162,15 @@ class MetaWorldTasks(TaskFamily):
             for n in names[split] for v in range(METAWORLD_VARIATIONS)]) for split in SPLITS}
 
 
-def make_family(name: str, seed: int = 0, **kwargs: Any) -> TaskFamily:
+def make_family(name: str, seed: int = 0) -> TaskFamily:
     """The family `name`: gridworld/<N>, dmc/cheetah_vel, dmc/reacher_goal, metaworld/ml1-<task>, metaworld/ml10."""
     suite, _, rest = name.partition("/")
     if suite == "gridworld" and rest.isdigit():
-        return GridGoals(int(rest), **kwargs)
+        return GridGoals(int(rest))
     if name == "dmc/cheetah_vel":
-        return CheetahVelocity(seed=seed, **kwargs)
+        return CheetahVelocity(seed=seed)
     if name == "dmc/reacher_goal":
-        return ReacherGoal(seed=seed, **kwargs)
+        return ReacherGoal(seed=seed)
     if suite == "metaworld" and rest.startswith("ml1-"):
         return MetaWorldTasks("ml1", rest[4:], seed=seed)
     if name == "metaworld/ml10":

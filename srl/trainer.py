@@ -68,7 +68,7 @@ def meta_eval_columns(summary: dict, rollouts: int) -> dict[str, float]:
     return row
 
 
-PAYLOAD_KEYS = ("agent", "step", "episode", "frame", "config", "obs_shape", "action_dim", "task")
+PAYLOAD_KEYS = ("agent", "step", "episode", "frame", "elapsed", "rng", "config", "obs_shape", "action_dim", "task")
 
 
 def check_payload(payload: dict, path: Path) -> None:
@@ -296,7 +296,7 @@ class Trainer:
 
     def save(self) -> None:
         payload = {"agent": self.agent.state_dict(), "step": self.step, "episode": self.episode,
-                   "frame": self.frame, "elapsed": self.elapsed + time.time() - self.start_time,
+                   "frame": self.frame, "elapsed": self._total_time(),
                    "rng": rng_state(), "config": self.config_yaml, "task": self.cfg.task.name,
                    "obs_shape": list(self.obs_shape), "action_dim": self.action_dim, "env_faults": self.env_faults,
                    "meta_episode": self.meta_episode, "replay_next_index": self.replay.next_index}

@@ -47,6 +47,19 @@ def test_a_text_file_or_a_run_directory_is_named_as_such(tmp_path):
         load_checkpoint(tmp_path)
 
 
+@pytest.mark.parametrize("key", ["agent", "step", "frame", "elapsed", "rng", "config", "obs_shape"])
+def test_a_plain_data_file_lacking_what_a_resume_reads_is_named_not_a_key_error(tmp_path, key):
+    from srl.trainer import check_payload
+
+    # What Trainer.save writes and Trainer._resume or eval.py read without a default.
+    payload = {"agent": {}, "step": 1, "episode": 1, "frame": 2, "elapsed": 0.5, "rng": rng_state(), "config": "",
+               "task": "gridworld/5", "obs_shape": [3, 8, 8], "action_dim": 2}
+    check_payload(payload, tmp_path / "checkpoint.pt")
+    del payload[key]
+    with pytest.raises(CheckpointError, match=f"checkpoint.pt lacks {key}: it was not written by srl"):
+        check_payload(payload, tmp_path / "checkpoint.pt")
+
+
 def test_a_full_disk_raises_its_oserror_and_keeps_the_previous_file(tmp_path, monkeypatch):
     path = tmp_path / "ckpt.pt"
     save_checkpoint(path, {"step": 1})

@@ -230,6 +230,7 @@ def test_help_says_which_groups_are_options():
     (["replay.capacty=10"], "replay.capacty is not a key of replay. Did you mean replay.capacity?"),
     (["num_train_frame=10"], "num_train_frame is not a key of the training config. Did you mean num_train_frames?"),
     (["seed.x=1"], "seed is a value, not a group of keys"),
+    (["task.difficulty=hard"], "setting it changes no schedule. Set num_train_frames=... and task.stddev_init/"),
 ])
 def test_a_mistyped_key_names_the_option_and_close_matches(tmp_path, args, message):
     # Hydra alone says "Could not override …, to append use +key=…" (exit 1), and srl refuses the +key next.

@@ -16,6 +16,7 @@ import torch
 
 import srl.agent as agent_module
 from srl.bench import bench_agent
+from srl.losses import REGISTRY as AUX_LOSSES
 from srl.nets import conv_relu
 from srl.replay import ReplayBuffer, ReplayLoader
 from test_precision import agent, batch, frozen_update
@@ -62,7 +63,7 @@ def test_fp32_update_on_cuda_matches_cpu(monkeypatch, exact_fp32):
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
-@pytest.mark.parametrize("aux", ["none", "srl", "dbc"])
+@pytest.mark.parametrize("aux", sorted(AUX_LOSSES))
 def test_updates_on_cuda_train_and_stay_there(aux, precision):
     learner, data = bench_agent(aux, precision, batch_size=16, device="cuda")
     before = {name: copy.deepcopy(module.state_dict()) for name, module in learner.modules().items()}

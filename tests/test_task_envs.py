@@ -45,7 +45,8 @@ def test_gridworld_set_task_reward_exactly_at_goal():
     family = make_family("gridworld/5")
     for task in family.tasks("train")[:3] + family.tasks("test")[:2]:
         goal = task.params["goal"]
-        env.unwrapped.set_task({**task.params, "terminate_on_goal": False})
+        env.unwrapped.set_task(task.params)
+        env.unwrapped.terminate_on_goal = False
         env.reset(seed=1)
         assert env.unwrapped.goal == goal
         visits = 0

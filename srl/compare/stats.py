@@ -14,7 +14,8 @@ ALL_TASKS = "all"
 
 
 def _bootstrap(score_dict: dict, func, reps: int, seed: int) -> tuple[dict, dict]:
-    """rliable's stratified bootstrap; its resampling draws from NumPy's global RNG, so seed that (and restore it)."""
+    """rliable's stratified bootstrap; its resampling draws from NumPy's global RNG, so seed that (and restore it):
+    its random_state argument goes to arch's, which is deprecated (FutureWarning)."""
     state = np.random.get_state()
     np.random.seed(seed)
     try:
@@ -108,7 +109,7 @@ def probability_of_improvement(final: dict[str, dict[str, np.ndarray]], reps: in
         # Rounded: two means of the same values summed in another order differ by ~1e-16 and must count as a tie.
         arrays = [_column(np.round(final[t][m], 9)) for m in (x, y) for t in tasks]
         point, ci = _bootstrap({f"{x},{y}": arrays}, functools.partial(_improvements, across=across), reps, seed)
-        labels = tasks + ([ALL_TASKS] if across else [])
+        labels = [*tasks, ALL_TASKS]
         for k, task in enumerate(labels):
             value, lo, hi = point[f"{x},{y}"][k], ci[f"{x},{y}"][0, k], ci[f"{x},{y}"][1, k]
             rows.append((task, x, y, value, lo, hi))

@@ -155,6 +155,7 @@ def paired_ratio(fps: dict[str, list[float]], name: str) -> float:
 
 
 def main() -> None:
+    """`python -m srl.envs.bench`: frames/s of one task per suite under each GL backend, standard and fast."""
     columns = [(b, f) for b in ("egl", "osmesa") for f in (False, True)]
     print(f"{'task':24s}" + "".join(f"{b + (' fast' if f else ''):>14s}" for b, f in columns) + "   (frames/s)")
     for task in TASKS:

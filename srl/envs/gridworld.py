@@ -39,7 +39,6 @@ class GridWorld(PixelEnv):
         self.dead_zone = dead_zone
         self.goal: Cell = self.goals[0]
         self._fixed_goal: Cell | None = None
-        self._next_terminate: bool | None = None  # set_task's terminate_on_goal, applied at the next reset
         self.pos: Cell = self.start
         self._edges = np.linspace(0, image_size, size + 1).round().astype(int)
         self._background = self._draw_background(image_size)
@@ -62,24 +61,16 @@ class GridWorld(PixelEnv):
         return cell
 
     def set_task(self, params: dict) -> None:
-        """A srl.tasks.GridGoals task: {"goal": (row, col)}, fixed from the next reset() on (every later episode); the
-        optional "terminate_on_goal" (bool) says if the goal ends episodes (unchanged without it; True by default)."""
-        unknown = set(params) - {"goal", "terminate_on_goal"}
-        if "goal" not in params or unknown:
-            raise ValueError(f"gridworld task parameters are {{'goal': (row, col)[, 'terminate_on_goal': bool]}}, "
-                             f"got keys {sorted(params)}")
+        """A srl.tasks.GridGoals task: {"goal": (row, col)}, fixed from the next reset() on (every later episode)."""
+        if set(params) != {"goal"}:
+            raise ValueError(f"gridworld task parameters are {{'goal': (row, col)}}, got keys {sorted(params)}")
         self._fixed_goal = self._cell(params["goal"])  # self.goal (this episode's) changes at reset
-        # Meta-RL rollouts that should keep collecting reward 1 per step at the goal (VariBAD's gridworld) pass False.
-        if "terminate_on_goal" in params:
-            self._next_terminate = bool(params["terminate_on_goal"])
 
     def _reset_sim(self, seed: int | None) -> None:
         if self._fixed_goal is None:
             self.goal = self.goals[int(self.np_random.integers(len(self.goals)))]
         else:
             self.goal = self._fixed_goal
-        if self._next_terminate is not None:
-            self.terminate_on_goal, self._next_terminate = self._next_terminate, None
         self.pos = self.start
 
     def _sim_step(self, action: np.ndarray) -> tuple[float, bool, bool, float]:

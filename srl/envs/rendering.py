@@ -121,7 +121,7 @@ def make_fast(model: mujoco.MjModel) -> None:
 
 
 def fast_scene(scene: mujoco.MjvScene) -> None:
-    """Turn off shadows and reflections: ~10x cheaper on software GL, small change to the picture."""
+    """Turn off shadows and reflections (with make_fast: ~9x the frames/s on Mesa), a small change to the picture."""
     import mujoco
 
     scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
