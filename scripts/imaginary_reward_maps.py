@@ -94,7 +94,7 @@ def final_belief(env, agent, task, rollouts: int, step: int) -> torch.Tensor:
 def load_run(run_dir: Path, refuse: Callable[[Any], str | None], seed: int = 0) -> tuple[dict, Any, Any, Any]:
     """(checkpoint payload, config, env, agent) of RUN_DIR/checkpoint.pt on the CPU. Exits with the checkpoint's
     problem when it is missing or corrupt, or with refuse(config) when that names one (before building anything)."""
-    from srl.checkpoint import CheckpointError, load_checkpoint
+    from srl.checkpoint import CheckpointError, check_payload, load_checkpoint
     from srl.config import config_from_yaml
     from srl.envs import make_env
     from srl.trainer import agent_from_checkpoint
@@ -102,8 +102,9 @@ def load_run(run_dir: Path, refuse: Callable[[Any], str | None], seed: int = 0) 
     path = run_dir / "checkpoint.pt"
     try:
         payload = load_checkpoint(path)
+        check_payload(payload, path)
         cfg = config_from_yaml(payload["config"])
-    except (CheckpointError, ValueError, KeyError) as e:
+    except (CheckpointError, ValueError) as e:
         sys.exit(str(e))
     problem = refuse(cfg)
     if problem:

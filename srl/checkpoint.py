@@ -7,12 +7,17 @@ import re
 import warnings
 import zipfile
 from pathlib import Path
-from typing import BinaryIO
+from typing import TYPE_CHECKING, BinaryIO
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
 from srl.atomic import atomic_write
+from srl.config import config_diff
+
+if TYPE_CHECKING:
+    from srl.agent import DrQV2Agent
 
 FORMAT_VERSION = 1
 
@@ -85,3 +90,60 @@ def set_rng_state(state: dict) -> None:
     np.random.set_state(("MT19937", np_state["keys"].numpy().astype(np.uint32), np_state["pos"],
                          np_state["has_gauss"], np_state["gauss"]))
     torch.set_rng_state(state["torch"])
+
+
+PAYLOAD_KEYS = ("agent", "step", "episode", "frame", "elapsed", "rng", "config", "obs_shape", "action_dim", "task")
+
+
+def check_payload(payload: dict, path: Path) -> None:
+    """Refuse a plain-data file that lacks what srl's checkpoints hold (before any key of it is read)."""
+    missing = [key for key in PAYLOAD_KEYS if key not in payload]
+    if missing:
+        raise CheckpointError(f"checkpoint {path} lacks {', '.join(missing)}: it was not written by srl, or it is "
+                              f"damaged. Use an earlier checkpoint or start a new run directory.")
+
+
+def check_compatible(payload: dict, obs_shape: tuple[int, ...], action_dim: int, path: Path,
+                     resuming: bool = False) -> None:
+    """Refuse a checkpoint made for another observation or action shape, naming the mismatch and the fix."""
+    saved_obs, saved_act = tuple(payload["obs_shape"]), int(payload["action_dim"])
+    if saved_obs != tuple(obs_shape) or saved_act != action_dim:
+        fix = (f"It was not made by this run (task={payload['task']}): restore this run's own checkpoint or start a "
+               f"new run directory." if resuming else
+               f"Evaluate it on the task it was trained on (task={payload['task']}).")
+        raise CheckpointError(f"checkpoint {path} was made for observations {saved_obs} and {saved_act}-d actions, "
+                              f"but this task has observations {tuple(obs_shape)} and {action_dim}-d actions. {fix}")
+
+
+def config_changes(checkpoint_yaml: str, run_yaml: str, ignore: tuple[str, ...] = ("resume",)) -> list[str]:
+    """'key: value (checkpoint) vs value (run)' for every setting that differs, the `ignore` keys aside."""
+    return config_diff(OmegaConf.to_container(OmegaConf.create(checkpoint_yaml)),
+                       OmegaConf.to_container(OmegaConf.create(run_yaml)), ("checkpoint", "run"), ignore)
+
+
+def load_agent_state(agent: DrQV2Agent, payload: dict, config_yaml: str, path: Path) -> None:
+    """Load a checkpoint's weights; one of another architecture (e.g. another agent.hidden_dim) is refused by a
+    CheckpointError naming the differing tensors, not torch's raw size-mismatch RuntimeError and a traceback."""
+    state = payload["agent"]
+    mine = {name: module.state_dict() for name, module in agent.modules().items()}
+    theirs = state.get("modules", {})
+    problems = [f"networks {sorted(theirs)} vs {sorted(mine)}"] if set(theirs) != set(mine) else []
+    for name in sorted(set(theirs) & set(mine)):
+        for key in sorted(set(theirs[name]) | set(mine[name])):
+            a, b = theirs[name].get(key), mine[name].get(key)
+            if a is None or b is None:
+                problems.append(f"{name}.{key} {'missing from the checkpoint' if a is None else 'unexpected'}")
+            elif tuple(a.shape) != tuple(b.shape):
+                problems.append(f"{name}.{key} {tuple(a.shape)} vs {tuple(b.shape)}")
+    if not problems:
+        try:
+            agent.load_state_dict(state)
+            return
+        except (RuntimeError, ValueError, KeyError) as e:  # e.g. optimizer state of another layout
+            problems.append(str(e).strip().splitlines()[0])
+    # The configs say why the shapes differ (e.g. agent.hidden_dim); the tensors say what differs.
+    changed = config_changes(payload.get("config", "{}"), config_yaml)
+    shown = "; ".join(problems[:6]) + (f"; and {len(problems) - 6} more" if len(problems) > 6 else "")
+    raise CheckpointError(f"checkpoint {path} was made for another architecture: {shown} (checkpoint vs this "
+                          f"run). Config differences: {'; '.join(changed) or 'none recorded'}. Resume it with the "
+                          f"config it was trained with, or start a new run directory.")

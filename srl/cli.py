@@ -106,21 +106,9 @@ def fail(message: str, code: int = 2) -> NoReturn:
     raise SystemExit(code)
 
 
-def _diff(a: dict, b: dict, prefix: str = "") -> list[str]:
-    keys = sorted(set(a) | set(b))
-    out = []
-    for k in keys:
-        va, vb = a.get(k), b.get(k)
-        if isinstance(va, dict) and isinstance(vb, dict):
-            out += _diff(va, vb, f"{prefix}{k}.")
-        elif va != vb:
-            out.append(f"{prefix}{k}: {va!r} (run) vs {vb!r} (now)")
-    return out
-
-
 def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[TrainConfig, str]:
     """The validated config and its YAML: a new run's, or the stored one of the run being resumed."""
-    from srl.config import RESUME_OVERRIDES, config_from_yaml, typed_config
+    from srl.config import RESUME_OVERRIDES, config_diff, config_from_yaml, typed_config
 
     stored = run_dir / "config.yaml"
     composed = OmegaConf.to_yaml(cfg, resolve=True)
@@ -134,10 +122,8 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[TrainConfig, str]:
             text = _with_resume_overrides(text, cfg)
         else:
             # Both with their schema defaults filled in: a key added to srl since the run started is no change.
-            old = OmegaConf.to_container(typed_config(text))
-            new = OmegaConf.to_container(typed_config(composed))
-            old.pop("resume", None), new.pop("resume", None)
-            changed = _diff(old, new)
+            changed = config_diff(OmegaConf.to_container(typed_config(text)),
+                                  OmegaConf.to_container(typed_config(composed)), ("run", "now"), ignore=("resume",))
             if changed:
                 raise UserError(f"{run_dir} already holds a run with a different config ({'; '.join(changed)}). "
                                 f"Choose a new run directory, or resume it unchanged with resume={run_dir} (which "
@@ -287,10 +273,9 @@ def evaluate(cfg: DictConfig) -> dict:
     import torch
 
     from srl.atomic import atomic_write_text
-    from srl.checkpoint import CheckpointError, load_checkpoint
+    from srl.checkpoint import CheckpointError, check_payload, load_checkpoint
     from srl.config import EvalConfig, config_from_yaml
     from srl.envs.registry import needs_gl
-    from srl.trainer import check_payload
     from srl.envs.rendering import RenderBackendError, setup_gl
 
     try:

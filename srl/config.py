@@ -320,6 +320,23 @@ def config_from_yaml(text: str) -> TrainConfig:
     return OmegaConf.to_object(typed_config(text))
 
 
+def config_diff(old: dict, new: dict, labels: tuple[str, str], ignore: tuple[str, ...] = ()) -> list[str]:
+    """'key: old (label) vs new (label)' for every dotted key whose value differs, the `ignore` keys aside."""
+    a, b = _flatten(old), _flatten(new)
+    return [f"{k}: {a.get(k)!r} ({labels[0]}) vs {b.get(k)!r} ({labels[1]})"
+            for k in sorted(set(a) | set(b)) if k not in ignore and a.get(k) != b.get(k)]
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict[str, object]:
+    out: dict[str, object] = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
 def typed_config(text: str) -> DictConfig:
     """The YAML merged into its schemas (a DictConfig): keys it lacks, e.g. from an older srl, get their defaults."""
     import yaml

@@ -31,36 +31,47 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 20, scale: int 
             writer.close()  # imageio's __exit__ skips this after an error: ffmpeg would write the file at exit
 
 
+def play_episode(env: gym.Env, agent: DrQV2Agent, step: int, sample: bool = False,
+                 belief: RunningBelief | None = None, frames: list[np.ndarray] | None = None
+                 ) -> tuple[float, int, bool | None]:
+    """One episode from env.reset() with the policy mean (draws at the step's σ with `sample`), acting on `belief`'s
+    context if given; its frames are appended to `frames` if given. Returns (return, length, success or None)."""
+    obs, _ = env.reset()
+    if belief is not None:
+        belief.start_rollout(obs, env)
+    if frames is not None:
+        frames.append(obs[-3:])
+    total, length, success, done = 0.0, 0, None, False
+    while not done:
+        action = agent.act(obs, step, eval_mode=True, context=belief.context if belief is not None else None,
+                           sample=sample)
+        obs, reward, terminated, truncated, info = env.step(action)
+        if belief is not None:
+            belief.observe(action, reward, obs, env)
+        total += float(reward)
+        length += 1
+        done = terminated or truncated
+        if "success" in info:  # None where the env reports no success (e.g. DMC)
+            success = bool(success) or bool(info["success"])
+        if frames is not None:
+            frames.append(obs[-3:])
+    return total, length, success
+
+
 def run_episodes(env: gym.Env, agent: DrQV2Agent, num_episodes: int, step: int, video_path: Path | None = None,
                  sample: bool = False) -> dict:
     """Run `num_episodes` with the policy mean (draws at the step's σ with `sample`); returns mean/std/min/max
     return, mean length, success rate."""
-    returns, lengths, successes = [], [], []
-    has_success = False
-    for episode in range(num_episodes):
-        obs, info = env.reset()
-        frames = [obs[-3:]] if video_path is not None and episode == 0 else None
-        total, length, success, done = 0.0, 0, False, False
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(agent.act(obs, step, eval_mode=True, sample=sample))
-            total += float(reward)
-            length += 1
-            done = terminated or truncated
-            if "success" in info:
-                has_success = True
-                success = success or bool(info["success"])
-            if frames is not None:
-                frames.append(obs[-3:])
-        if frames is not None:
-            write_video(video_path, frames)
-        returns.append(total)
-        lengths.append(length)
-        successes.append(success)
+    frames = [] if video_path is not None else None
+    returns, lengths, successes = zip(*(play_episode(env, agent, step, sample, frames=frames if episode == 0 else None)
+                                        for episode in range(num_episodes)))
+    if frames:
+        write_video(video_path, frames)
     summary = {"episodes": num_episodes, "episode_reward": float(np.mean(returns)),
                "episode_reward_std": float(np.std(returns)), "episode_reward_min": float(np.min(returns)),
                "episode_reward_max": float(np.max(returns)), "episode_length": float(np.mean(lengths))}
-    if has_success:
-        summary["success_rate"] = float(np.mean(successes))
+    if any(success is not None for success in successes):
+        summary["success_rate"] = float(np.mean([bool(success) for success in successes]))
     return summary
 
 
@@ -76,24 +87,12 @@ def run_meta_episodes(env: gym.Env, agent: DrQV2Agent, tasks: list[Task], rollou
         env.unwrapped.set_task(task.params)
         belief = RunningBelief(agent)
         for k in range(rollouts):
-            obs, info = env.reset()
-            belief.start_rollout(obs, env)
-            if frames is not None and i == j == 0:
-                frames.append(obs[-3:])
-            done, length = False, 0
-            while not done:
-                action = agent.act(obs, step, eval_mode=True, context=belief.context, sample=sample)
-                obs, reward, terminated, truncated, info = env.step(action)
-                belief.observe(action, reward, obs, env)
-                returns[i, j, k] += float(reward)
-                length += 1
-                done = terminated or truncated
-                if "success" in info:
-                    has_success = True
-                    successes[i, j, k] |= bool(info["success"])
-                if frames is not None and i == j == 0:
-                    frames.append(obs[-3:])
+            returns[i, j, k], length, success = play_episode(env, agent, step, sample, belief,
+                                                             frames if i == j == 0 else None)
             lengths.append(length)
+            if success is not None:
+                has_success = True
+                successes[i, j, k] = success
     if frames:
         write_video(video_path, frames)
     # Per rollout index k (lists of length N): the mean "return" over tasks and repeats; "length" the mean rollout

@@ -49,7 +49,7 @@ def test_a_text_file_or_a_run_directory_is_named_as_such(tmp_path):
 
 @pytest.mark.parametrize("key", ["agent", "step", "frame", "elapsed", "rng", "config", "obs_shape"])
 def test_a_plain_data_file_lacking_what_a_resume_reads_is_named_not_a_key_error(tmp_path, key):
-    from srl.trainer import check_payload
+    from srl.checkpoint import check_payload
 
     # What Trainer.save writes and Trainer._resume or eval.py read without a default.
     payload = {"agent": {}, "step": 1, "episode": 1, "frame": 2, "elapsed": 0.5, "rng": rng_state(), "config": "",
