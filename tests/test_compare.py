@@ -235,6 +235,25 @@ def test_raw_returns_of_several_tasks_get_no_across_task_rows(tmp_path):
         compare([tmp_path], tmp_path / "out", normalize="raw", bounds={"dmc/walker_run": (0, 1000)}, reps=REPS)
 
 
+def test_raw_returns_below_one_keep_three_decimals(tmp_path):
+    for seed, reward in enumerate([0.0, 1 / 6, 1 / 3]):
+        write_run(tmp_path, "gridworld/5", "none", seed, [0, reward])
+    md = compare([tmp_path], tmp_path / "out", normalize="raw", reps=REPS)
+    assert "| gridworld/5 | none | 3 | 0.167 [" in md, md  # the mean; one decimal would print 0.2
+
+
+def test_meta_rl_runs_are_never_pooled_with_plain_runs_of_their_task(tmp_path):
+    # A meta-RL run's score is its last rollout on test tasks, another quantity than a plain run's return.
+    for seed in range(2):
+        write_run(tmp_path, "gridworld/5", "none", seed, [0, 0.5])
+        write_run(tmp_path, "gridworld/5", "none", seed + 10, [0, -2.0], extra="meta:\n  rollouts: 2\n")
+    runs = load_runs([tmp_path])
+    assert sorted({(r.task, r.seed) for r in runs}) == [("gridworld/5", 0), ("gridworld/5", 1),
+                                                        ("gridworld/5@meta", 10), ("gridworld/5@meta", 11)]
+    _, _, final = scores_of([tmp_path], normalize="raw")
+    assert final["gridworld/5"]["none"].tolist() == [0.5, 0.5] and final["gridworld/5@meta"]["none"].tolist() == [-2, -2]
+
+
 def test_a_dotted_group_by_key_splits_an_ablation_into_methods(tmp_path):
     for seed in range(4):
         horizon = 1 + seed % 2  # seeds 0, 2 at horizon 1; 1, 3 at horizon 2

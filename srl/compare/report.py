@@ -8,6 +8,7 @@ from typing import Optional, Sequence
 
 import matplotlib
 import matplotlib.pyplot as plt
+from matplotlib.ticker import EngFormatter
 import numpy as np
 import pandas as pd
 import seaborn as sns
@@ -143,6 +144,12 @@ def _tidy(table: pd.DataFrame, poi: pd.DataFrame) -> pd.DataFrame:
     return pd.concat([table, poi[["task", "method", "metric", "value", "lo", "hi"]]], ignore_index=True)
 
 
+def _digits(final: dict[str, dict[str, np.ndarray]]) -> int:
+    """Decimals for raw scores by their largest magnitude: 3 below 1 (a gridworld's 0.167), 2 below 10, else 1."""
+    largest = max(float(np.abs(scores).max()) for methods in final.values() for scores in methods.values())
+    return 3 if largest < 1 else 2 if largest < 10 else 1
+
+
 def _plot_curves(path: Path, grids: dict[str, np.ndarray], curve_stats: dict, colors: dict, ylabel: str) -> None:
     ncols = min(len(grids), 3)
     nrows = math.ceil(len(grids) / ncols)
@@ -150,9 +157,10 @@ def _plot_curves(path: Path, grids: dict[str, np.ndarray], curve_stats: dict, co
     for ax, (task, grid) in zip(axes.flat, grids.items()):
         stats = curve_stats[task]
         plot_utils.plot_sample_efficiency_curve(
-            grid / 1e6, {m: s[0] for m, s in stats.items()}, {m: s[1] for m, s in stats.items()},
-            algorithms=sorted(stats), colors=colors, ax=ax, xlabel="frames (millions)", ylabel=ylabel,
+            grid, {m: s[0] for m, s in stats.items()}, {m: s[1] for m, s in stats.items()},
+            algorithms=sorted(stats), colors=colors, ax=ax, xlabel="frames", ylabel=ylabel,
             labelsize="large", ticklabelsize="medium", marker="", legend=True, legendsize="medium")
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 250k, 1.5M: short runs too
         ax.set_title(task)
     for ax in axes.flat[len(grids):]:
         ax.set_visible(False)
@@ -203,7 +211,7 @@ def compare(paths: Sequence[Path | str], out: Optional[Path | str] = None, metri
 
     score_name = {("return", "raw"): "return", ("return", "minmax"): "min-max normalised return"}.get(
         (metric, normalize), "success rate")
-    digits = 3 if unit else 1
+    digits = 3 if unit else _digits(final)
     base = os.path.commonpath([str(r.path.parent) for r in runs])
     md = "\n\n".join([
         f"# Comparison: {', '.join(methods)}",

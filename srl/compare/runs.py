@@ -16,6 +16,7 @@ COLUMNS = {"return": "episode_reward", "success": "success_rate"}
 BOOKKEEPING = ("seed", "resume", "device", "save_video", "checkpoint_every_frames", "log_every_updates", "wandb.",
                "replay.save", "replay.prefetch")
 DMC_EPISODE_FRAMES = 1000  # dm_control's episode, for a config.yaml without task.episode_frames
+META_SUFFIX = "@meta"  # on the task of a meta-RL run (meta.rollouts > 0)
 FEW_RUNS = 5  # below this many runs a percentile bootstrap CI covers the mean far less often than 95%
 
 
@@ -114,7 +115,9 @@ def load_run(path: Path, group_by: Sequence[str] = ("aux",)) -> Run:
     # A dotted key the run's config lacks (aux.horizon of an aux=none run) stays out of its label.
     method = "+".join(f"{g}={settings[g]}" if "." in g else str(get(f"{g}.name"))
                       for g in group_by if "." not in g or g in settings)
-    return Run(path=path, task=str(get("task.name")), method=method,
+    # A meta-RL run scores the last rollout of its test tasks: another problem than its task's plain runs solve.
+    task = str(get("task.name")) + (META_SUFFIX if OmegaConf.select(cfg, "meta.rollouts", default=0) else "")
+    return Run(path=path, task=task, method=method,
                seed=int(get("seed")), planned_frames=int(planned), eval_every_frames=eval_every,
                evals=_read_evals(path, eval_every), settings=settings,
                episode_frames=int(episode_frames) if episode_frames is not None else None)
