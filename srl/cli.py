@@ -224,11 +224,6 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
             setup_gl(config.render.backend)
         if not existed:
             atomic_write_text(run_dir / "config.yaml", text)
-        elif text != (old := (run_dir / "config.yaml").read_text()):  # resume= with RESUME_OVERRIDES
-            was, now = OmegaConf.create(old), OmegaConf.create(text)
-            changed = ", ".join(f"{key}={now[key]}" for key in RESUME_OVERRIDES if was.get(key) != now.get(key))
-            atomic_write_text(run_dir / "config.yaml", text)
-            print(f"note: {run_dir / 'config.yaml'} now records {changed}, given with resume=.", file=sys.stderr)
         try:
             trainer = Trainer(config, run_dir, text)
         except BaseException as e:
@@ -241,6 +236,12 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
                 raise UserError(f"out of memory building the run ({e}). The replay holds replay.capacity="
                                 f"{capacity} transitions of frames in memory: lower replay.capacity.") from e
             raise
+        # Only once the checkpoint has loaded: a resume refused above leaves config.yaml as it was.
+        if existed and text != (old := (run_dir / "config.yaml").read_text()):  # resume= with RESUME_OVERRIDES
+            was, now = OmegaConf.create(old), OmegaConf.create(text)
+            changed = ", ".join(f"{key}={now[key]}" for key in RESUME_OVERRIDES if was.get(key) != now.get(key))
+            atomic_write_text(run_dir / "config.yaml", text)
+            print(f"note: {run_dir / 'config.yaml'} now records {changed}, given with resume=.", file=sys.stderr)
         trainer.train()
     except (UserError, CheckpointError, RenderBackendError) as e:
         if not existed and run_dir.is_dir() and not any(run_dir.iterdir()):

@@ -285,6 +285,18 @@ def test_a_second_trainer_in_a_run_directory_is_refused(trained_run, tmp_path):
     assert {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()} == before
 
 
+def test_a_refused_resume_leaves_the_run_directory_as_it_was(trained_run, tmp_path):
+    run_dir = tmp_path / "r"
+    shutil.copytree(trained_run, run_dir)
+    for name in ("checkpoint.pt", "checkpoint.prev.pt"):
+        (run_dir / name).write_bytes((run_dir / name).read_bytes()[:1000])  # both torn
+    before = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
+    result = run("train.py", f"resume={run_dir}", "num_train_frames=400", timeout=120)
+    assert result.returncode == 2 and f"no usable checkpoint in {run_dir}" in result.stderr, result.stderr[-2000:]
+    assert "now records" not in result.stderr
+    assert {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()} == before  # config.yaml included
+
+
 def test_a_filesystem_without_flock_runs_unguarded(tmp_path, monkeypatch):
     import errno
     import fcntl
