@@ -20,6 +20,7 @@ if TYPE_CHECKING:
     from srl.agent import DrQV2Agent
 
 FORMAT_VERSION = 1
+EARLIER = "Use an earlier checkpoint (checkpoint.prev.pt beside it, if there is one) or start a new run directory."
 
 
 class CheckpointError(RuntimeError):
@@ -59,15 +60,18 @@ def load_checkpoint(path: Path) -> dict:
         refused = next((line for line in lines if "GLOBAL" in line), None)
         if refused is None:
             why = next((line for line in lines if line.startswith("Unsupported")), "not a pickle torch reads")
-            raise CheckpointError(f"checkpoint {path} is corrupt, truncated or not a checkpoint ({why}). Use an "
-                                  f"earlier checkpoint or start a new run directory.") from e
+            raise CheckpointError(f"checkpoint {path} is corrupt, truncated or not a checkpoint ({why}). "
+                                  f"{EARLIER}") from e
         raise CheckpointError(
             f"checkpoint {path} holds objects other than plain tensors and containers, so it was refused "
             f"(loading it could execute code). Only load checkpoints written by srl. Details: "
             f"{refused.split('. Please')[0]}") from e
-    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, KeyError, ValueError) as e:
-        raise CheckpointError(f"checkpoint {path} is corrupt, truncated or not a checkpoint ({e}). Use an earlier "
-                              f"checkpoint or start a new run directory.") from e
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, KeyError, ValueError, IndexError) as e:
+        # torch's own text can be a paragraph (the zip reader's advice) or empty (a file of one pickle opcode)
+        first = str(e).strip().split(". ")[0].splitlines()
+        why = "an empty file" if path.stat().st_size == 0 else type(e).__name__ + (f": {first[0]}" if first else "")
+        raise CheckpointError(f"checkpoint {path} is corrupt, truncated or not a checkpoint ({why}). "
+                              f"{EARLIER}") from e
     if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"checkpoint {path} is not an srl checkpoint of format {FORMAT_VERSION}.")
     return payload

@@ -38,9 +38,12 @@ def test_truncated_checkpoint_is_refused(tmp_path):
         load_checkpoint(path)
 
 
-def test_a_text_file_or_a_run_directory_is_named_as_such(tmp_path):
-    (tmp_path / "notes.txt").write_text("hello\n")
-    with pytest.raises(CheckpointError, match="not a checkpoint"):
+@pytest.mark.parametrize("text,why", [("hello\n", "KeyError: 101"), ("aux: srl\n", "IndexError: pop from empty list"),
+                                      ("", "an empty file")])
+def test_a_text_file_or_a_run_directory_is_named_as_such(tmp_path, text, why):
+    # A config.yaml passed for the checkpoint: torch's legacy loader reads its first byte as a pickle opcode.
+    (tmp_path / "notes.txt").write_text(text)
+    with pytest.raises(CheckpointError, match=rf"not a checkpoint \({why}\)\. Use an earlier checkpoint"):
         load_checkpoint(tmp_path / "notes.txt")
     save_checkpoint(tmp_path / "checkpoint.pt", {"step": 1})
     with pytest.raises(CheckpointError, match=f"is a directory: pass {tmp_path / 'checkpoint.pt'}"):
