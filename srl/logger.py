@@ -60,14 +60,14 @@ class Logger:
     faults.csv (environment faults)."""
 
     def __init__(self, run_dir: Path, config: dict, wandb_cfg: WandbConfig, resume_frame: int) -> None:
-        """Rows and events past resume_frame go; -1 (a fresh start, perhaps over a run killed before its first
+        """Rows and events logged past resume_frame go; -1 (a fresh start, perhaps over a run killed before its first
         checkpoint) drops every CSV row and TensorBoard event already here."""
         from torch.utils.tensorboard import SummaryWriter
 
         self.csv = {kind: CSVLog(run_dir / f"{kind}.csv") for kind in ("train", "eval", "update", "faults")}
         for log in self.csv.values():
             log.truncate_after(resume_frame)
-        self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=max(resume_frame, 0))
+        self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=resume_frame + 1)  # events at resume_frame stay
         self.wandb = None
         if wandb_cfg.mode != "disabled":
             import wandb

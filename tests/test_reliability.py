@@ -445,6 +445,26 @@ def test_csv_header_widens_for_metrics_that_appear_later(tmp_path):
         {"frame": "6", "skipped_updates": "", "critic_loss": "0.25", "aux/loss": "0.1"}]
 
 
+@pytest.mark.parametrize("resume_frame,kept", [(100, [0, 100]), (-1, [])])
+def test_a_resume_keeps_the_logs_up_to_its_checkpoint_frame_in_csv_and_tensorboard_alike(tmp_path, resume_frame, kept):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from srl.config import WandbConfig
+    from srl.logger import Logger
+
+    first = Logger(tmp_path, {}, WandbConfig(), resume_frame=-1)
+    for frame in (0, 100, 200):  # the checkpoint came at 100, after its eval; the eval at 200 is lost with the crash
+        first.log("eval", {"frame": frame, "episode_reward": float(frame)})
+    first.close()
+    resumed = Logger(tmp_path, {}, WandbConfig(), resume_frame=resume_frame)
+    resumed.log("eval", {"frame": 300, "episode_reward": 300.0})
+    resumed.close()
+    assert [int(r["frame"]) for r in rows(tmp_path / "eval.csv")] == [*kept, 300]
+    events = EventAccumulator(str(tmp_path / "tb"))
+    events.Reload()
+    assert [e.step for e in events.Scalars("eval/episode_reward")] == [*kept, 300]
+
+
 def test_second_ctrl_c_stops_at_once():
     stop = StopSignals()
     stop.catch()
