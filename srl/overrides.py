@@ -1,5 +1,5 @@
-"""Checks of train.py's command-line overrides that run before Hydra composes them: a mistyped key is named with
-the chosen option and its close matches (Hydra's own error suggests adding it with `+`)."""
+"""Checks of train.py's and eval.py's command-line overrides that run before Hydra composes them: a mistyped key or
+group option is named with its close matches (Hydra's own error suggests adding a key with `+`)."""
 from __future__ import annotations
 
 import dataclasses
@@ -15,7 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from srl import belief, losses
 from srl.cli import fail
-from srl.config import AGENT_SCHEMAS, TaskConfig, TrainConfig
+from srl.config import AGENT_SCHEMAS, EvalConfig, TaskConfig, TrainConfig
 
 CFG_DIR = Path(__file__).resolve().parents[1] / "cfgs"
 
@@ -41,30 +41,46 @@ def _chosen(overrides: list[Override], groups: list[str]) -> dict[str, list[str]
     return chosen
 
 
+def _refuse_option(group: str, name: str, names: list[str]) -> NoReturn:
+    close = difflib.get_close_matches(name, names, n=3, cutoff=0.6)
+    hint = f"Did you mean {' or '.join(f'{group}={c}' for c in close)}? " if close else ""
+    fail(f"{group}={name} is not an option of {group}. {hint}Its options: {', '.join(names)}.")
+
+
 def _refuse(key: str, prefix: str, name: str, where: str, names: list[str]) -> NoReturn:
     close = difflib.get_close_matches(name, names, n=3, cutoff=0.6)
     hint = f"Did you mean {' or '.join(prefix + c for c in close)}? " if close else ""
     fail(f"{key} is not a key of {where}. {hint}Its keys: {', '.join(sorted(names))}.")
 
 
-def check_keys(args: list[str]) -> None:
-    """Refuse (exit 2) a key that the chosen option's schema lacks, naming the close matches. A sweep's key passes if
-    any of its options has it; additions (+), deletions (~), hydra.* and wrong types are left to Hydra."""
+def _overrides(args: list[str], additions: bool = False) -> list[Override]:
+    """The command line's overrides that srl checks: not hydra.* or a package's, nor +, ++ or ~ unless `additions`;
+    [] for shell completion or a syntax error (Hydra's to report)."""
     # Hydra's own parser, so that its flags' values (`-sc install=bash`) are not read as overrides.
     parsed = get_args_parser().parse_known_args(args)[0]
     if parsed.shell_completion:
-        return
+        return []
     try:
         overrides = OverridesParser.create().parse_overrides(parsed.overrides)
-    except OverrideParseException:  # a syntax error is Hydra's to report
-        return
+    except OverrideParseException:
+        return []
+    return [o for o in overrides if not (o.key_or_group.startswith("hydra") or o.package is not None or
+                                         (not additions and (o.is_add() or o.is_delete() or o.is_force_add())))]
+
+
+def check_keys(args: list[str]) -> None:
+    """Refuse (exit 2) a group option that does not exist, or a key that the chosen option's schema lacks, naming the
+    close matches. A sweep's key passes if any of its options has it; wrong types are left to Hydra."""
+    overrides = _overrides(args)
     options = _option_schemas()
     chosen = _chosen(overrides, list(options))
+    for group, names in chosen.items():
+        for name in names:
+            if name not in options[group]:
+                _refuse_option(group, name, sorted(options[group]))
     top = {f.name: f for f in dataclasses.fields(TrainConfig)}
     for o in overrides:
         key = o.key_or_group
-        if o.is_add() or o.is_delete() or o.is_force_add() or key.startswith("hydra") or o.package is not None:
-            continue
         if key == "task.difficulty":  # the schedule was read from the suite yaml when the task preset was made
             fail("task.difficulty names the DrQ-v2 group whose schedule the task's preset holds; setting it changes "
                  "no schedule. Set num_train_frames=... and task.stddev_init/stddev_final/stddev_duration=... instead.")
@@ -85,3 +101,21 @@ def check_keys(args: list[str]) -> None:
         name = rest.partition(".")[0]
         if fields and all(name not in names for names in fields):
             _refuse(key, f"{head}.", name, where, sorted(set().union(*fields)))
+
+
+def check_eval_keys(args: list[str]) -> None:
+    """eval.py: refuse (exit 2) a key EvalConfig lacks, added (+key) or not, naming the close matches, and a missing
+    checkpoint=."""
+    overrides = _overrides(args, additions=True)
+    fields = sorted(f.name for f in dataclasses.fields(EvalConfig))
+    for o in overrides:
+        key = o.key_or_group
+        if "." in key:
+            fail(f"{key}: eval.py takes no config groups or nested keys; the agent, loss and belief come from the "
+                 f"checkpoint. Its keys: {', '.join(fields)}.")
+        if key not in fields:
+            _refuse(key, "", key, "eval.py's config", fields)
+    parsed = get_args_parser().parse_known_args(args)[0]
+    if not (parsed.help or parsed.hydra_help or parsed.cfg or parsed.shell_completion or parsed.info) and \
+            not any(o.key_or_group == "checkpoint" for o in overrides):
+        fail("eval.py needs the checkpoint to evaluate: python eval.py checkpoint=<run_dir>/checkpoint.pt")

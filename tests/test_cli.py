@@ -231,12 +231,25 @@ def test_help_says_which_groups_are_options():
     (["num_train_frame=10"], "num_train_frame is not a key of the training config. Did you mean num_train_frames?"),
     (["seed.x=1"], "seed is a value, not a group of keys"),
     (["task.difficulty=hard"], "setting it changes no schedule. Set num_train_frames=... and task.stddev_init/"),
+    (["aux=srll"], "aux=srll is not an option of aux. Did you mean aux=srl? Its options: dbc, mico, none, simsr, srl."),
+    (["agent=drm,drqv3"], "agent=drqv3 is not an option of agent. Did you mean agent=drqv2?"),
 ])
 def test_a_mistyped_key_names_the_option_and_close_matches(tmp_path, args, message):
     # Hydra alone says "Could not override …, to append use +key=…" (exit 1), and srl refuses the +key next.
     result = run("train.py", *TINY, *args, f"hydra.run.dir={tmp_path / 'run'}")
     assert result.returncode == 2 and message in result.stderr, result.stderr[-2000:]
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("args,message", [
+    (["checkpoint=x.pt", "episode=3"], "episode is not a key of eval.py's config. Did you mean episodes or"),
+    (["checkpoint=x.pt", "+episode=3"], "episode is not a key of eval.py's config."),  # Hydra would add it, unused
+    (["checkpoint=x.pt", "agent.lr=1"], "agent.lr: eval.py takes no config groups or nested keys"),
+    (["episodes=3"], "eval.py needs the checkpoint to evaluate: python eval.py checkpoint=<run_dir>/checkpoint.pt"),
+])
+def test_eval_names_a_mistyped_key_and_a_missing_checkpoint(args, message):
+    result = run("eval.py", *args)
+    assert result.returncode == 2 and message in result.stderr, result.stderr[-2000:]
 
 
 def test_the_values_of_hydras_own_flags_are_not_read_as_keys():
