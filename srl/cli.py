@@ -1,6 +1,7 @@
 """What train.py and eval.py do: validate before writing anything, then train or evaluate; clear errors."""
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import sys
@@ -25,6 +26,11 @@ def _slug(text: str) -> str:
     return str(text).replace("/", "-")
 
 
+def _digest(text: str) -> str:
+    """6 hex digits naming a sweep job by its overrides: the same job gets the same folder in a grid extended later."""
+    return hashlib.sha1(str(text).encode()).hexdigest()[:6]
+
+
 def prepare_hydra(argv: list[str]) -> None:
     """Check task names on the command line (with close matches) and register every config before Hydra runs."""
     from srl.config import register_configs
@@ -43,6 +49,7 @@ def prepare_hydra(argv: list[str]) -> None:
             extra.append(name)
     OmegaConf.register_new_resolver("run_dir", lambda resume, default: resume or default, replace=True)
     OmegaConf.register_new_resolver("slug", _slug, replace=True)
+    OmegaConf.register_new_resolver("digest", _digest, replace=True)
     register_configs(tuple(extra))
     check_keys(argv[1:])
 

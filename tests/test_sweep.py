@@ -32,12 +32,19 @@ def run_dirs(sweep: Path) -> list[str]:
     return sorted(p.name for p in sweep.iterdir() if p.is_dir() and not p.name.startswith("."))
 
 
+def run_names(sweep: Path) -> list[str]:
+    """Run folders without the digest of their job's overrides that ends each name."""
+    names = run_dirs(sweep)
+    assert all(len(n.rsplit("_", 1)[1]) == 6 for n in names), names
+    return [n.rsplit("_", 1)[0] for n in names]
+
+
 def test_joblib_sweep_runs_in_parallel_and_compares(tmp_path):
     sweep = tmp_path / "sweep"
     train("-m", "aux=none,srl", "seed=1", "task=gridworld/5", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
           *TINY, f"hydra.sweep.dir={sweep}")
-    # One directory per job under the sweep: job number first (unique), then task, agent, aux and seed.
-    assert run_dirs(sweep) == ["0_gridworld-5_drqv2_none_s1", "1_gridworld-5_drqv2_srl_s1"]
+    # One directory per job under the sweep: task, agent, aux and seed, then a digest of the job's overrides.
+    assert run_names(sweep) == ["gridworld-5_drqv2_none_s1", "gridworld-5_drqv2_srl_s1"]
     for name in run_dirs(sweep):
         assert {"config.yaml", "checkpoint.pt", "eval.csv", "train.csv"} <= {p.name for p in (sweep / name).iterdir()}
 
@@ -49,17 +56,28 @@ def test_joblib_sweep_runs_in_parallel_and_compares(tmp_path):
     out = sweep / "compare"
     assert {"summary.md", "summary.csv", "curves.png", "profiles.png"} <= {p.name for p in out.iterdir()}
     summary = (out / "summary.md").read_text()
-    assert "0_gridworld-5_drqv2_none_s1" in summary and "1_gridworld-5_drqv2_srl_s1" in summary
+    assert all(name in summary for name in run_dirs(sweep))
 
 
 def test_submitit_local_sweep_over_a_task_list(tmp_path):
     sweep = tmp_path / "sweep"
     train("-m", "task=gridworld/3,gridworld/5", "aux=none", "hydra/launcher=submitit_local", *TINY,
           f"hydra.sweep.dir={sweep}")
-    assert run_dirs(sweep) == ["0_gridworld-3_drqv2_none_s1", "1_gridworld-5_drqv2_none_s1"]
+    assert run_names(sweep) == ["gridworld-3_drqv2_none_s1", "gridworld-5_drqv2_none_s1"]
     assert list((sweep / ".submitit").glob("*/*_log.out")), "submitit keeps each job's logs under .submitit/"
     # srl.compare finds the two runs and skips the submitit folder.
     assert sorted(r.task for r in load_runs([sweep])) == ["gridworld/3", "gridworld/5"]
+
+
+def test_a_grid_extended_later_resumes_its_runs_instead_of_starting_them_again(tmp_path):
+    sweep = tmp_path / "sweep"
+    train("-m", "aux=srl", "seed=1", "task=gridworld/5", *TINY, f"hydra.sweep.dir={sweep}")
+    (first,) = run_dirs(sweep)
+    extended = train("-m", "aux=none,srl", "seed=1", "task=gridworld/5", *TINY, f"hydra.sweep.dir={sweep}")
+    # srl was job 0 and is job 1 now: its folder is named by its overrides, so it is found again, complete.
+    assert run_names(sweep) == ["gridworld-5_drqv2_none_s1", "gridworld-5_drqv2_srl_s1"] and first in run_dirs(sweep)
+    assert f"resumed from {sweep / first / 'checkpoint.pt'} at frame 80" in extended.stdout + extended.stderr
+    assert len(load_runs([sweep])) == 2
 
 
 def test_rerun_of_a_killed_sweep_job_resumes(tmp_path):
@@ -68,12 +86,12 @@ def test_rerun_of_a_killed_sweep_job_resumes(tmp_path):
     args = [sys.executable, "train.py", "-m", "aux=none", "task=gridworld/5",
             *[a for a in TINY if not a.startswith(("num_train_frames", "replay.save"))],
             "num_train_frames=300", "checkpoint_every_frames=20", f"hydra.sweep.dir={sweep}"]
-    run = sweep / "0_gridworld-5_drqv2_none_s1"
     first = subprocess.Popen(args, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                              start_new_session=True)
     deadline = time.time() + 120
-    while not (run / "checkpoint.pt").exists() and first.poll() is None and time.time() < deadline:
+    while not list(sweep.glob("*/checkpoint.pt")) and first.poll() is None and time.time() < deadline:
         time.sleep(0.02)
+    (run,) = [sweep / name for name in run_dirs(sweep)]
     os.killpg(first.pid, signal.SIGKILL)  # what a preempted job gets once its grace period is over
     first.wait()
     killed_at = load_checkpoint(run / "checkpoint.pt")["frame"]
