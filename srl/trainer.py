@@ -146,8 +146,12 @@ class Trainer:
             self.replay.delete_saved_episodes()
         # resume_frame -1 on a fresh start drops rows a run killed before its first checkpoint had logged; kept,
         # they would duplicate the restarted run's eval frame 0 and episodes 1, 2, ...
-        self.logger = Logger(run_dir, OmegaConf.to_container(OmegaConf.create(config_yaml)), cfg.wandb,
-                             resume_frame=self.frame if checkpoint is not None else -1)
+        resume_frame = self.frame if checkpoint is not None else -1
+        self.logger = Logger(run_dir, OmegaConf.to_container(OmegaConf.create(config_yaml)), cfg.wandb, resume_frame)
+        for video in (run_dir / "videos").glob("eval_*.mp4"):  # as their eval.csv rows: those evaluations run again
+            frame = video.stem.removeprefix("eval_")
+            if frame.isdigit() and int(frame) > resume_frame:
+                video.unlink()
         self.loader: ReplayLoader | None = None
         self.updates = self.skips_in_a_row = 0  # in this process (log_every_updates counts from its start)
 

@@ -136,6 +136,18 @@ def test_resuming_without_the_replay_warns_that_the_experiment_changes(tmp_path,
     assert "holds none of the episodes the checkpoint's replay had" in capsys.readouterr().err
 
 
+def test_resume_drops_the_videos_of_evaluations_after_the_checkpoint(tmp_path):
+    run_dir = tmp_path / "r"
+    train(run_dir)
+    last = frames(run_dir / "eval.csv")[-1]
+    (run_dir / "videos").mkdir(exist_ok=True)
+    for frame in (last, last + 50):  # the second from an evaluation the checkpoint did not see
+        (run_dir / "videos" / f"eval_{frame}.mp4").write_bytes(b"mp4")
+    train(run_dir)  # complete already: it resumes at the final checkpoint and stops
+    assert (run_dir / "videos" / f"eval_{last}.mp4").exists()
+    assert not (run_dir / "videos" / f"eval_{last + 50}.mp4").exists()
+
+
 def test_resume_drops_episodes_stored_after_the_checkpoint(tmp_path, monkeypatch):
     """A run killed after a checkpoint resumes with the replay it had then, as with its logs: no experience that its
     frame count does not count."""
