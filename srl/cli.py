@@ -194,6 +194,16 @@ def check_device(name: str) -> None:
                          f"cuda:0 to cuda:{torch.cuda.device_count() - 1}, or device=cuda.")
 
 
+def _remove_empty(run_dir: Path) -> None:
+    """Remove a refused new run's empty directory, and its empty parents below the working directory (Hydra's
+    runs/<date>/), so that a refused config leaves nothing behind."""
+    cwd = Path.cwd().resolve()
+    for path in (run_dir.resolve(), *run_dir.resolve().parents):
+        if path == cwd or cwd not in path.parents or not path.is_dir() or any(path.iterdir()):
+            return
+        path.rmdir()
+
+
 def lock_run_dir(run_dir: Path) -> int:
     """Hold an exclusive lock on the run directory for this process: a second trainer there (a double launch, a
     requeue while the job still runs) would interleave its logs, replay and checkpoints with this one's."""
@@ -251,8 +261,8 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
             print(f"note: {run_dir / 'config.yaml'} now records {changed}, given with resume=.", file=sys.stderr)
         trainer.train()
     except (UserError, CheckpointError, RenderBackendError) as e:
-        if not existed and run_dir.is_dir() and not any(run_dir.iterdir()):
-            run_dir.rmdir()
+        if not existed:
+            _remove_empty(run_dir)
         fail(str(e), code=2)
     except Stopped as e:
         fail(f"stopped by {e} at frame {trainer.frame}, after saving {run_dir / 'checkpoint.pt'} there (the "

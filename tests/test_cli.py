@@ -252,6 +252,13 @@ def test_eval_names_a_mistyped_key_and_a_missing_checkpoint(args, message):
     assert result.returncode == 2 and message in result.stderr, result.stderr[-2000:]
 
 
+def test_a_refused_config_leaves_no_empty_run_folders_behind(tmp_path):
+    result = subprocess.run([sys.executable, str(ROOT / "train.py"), *TINY, "agent.batch_size=-1"], cwd=tmp_path,
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2 and "agent.batch_size=-1 is invalid" in result.stderr, result.stderr[-2000:]
+    assert list(tmp_path.iterdir()) == []  # not even Hydra's runs/<date>/
+
+
 def test_the_values_of_hydras_own_flags_are_not_read_as_keys():
     result = run("train.py", "-sc", "install=bash")  # shell completion: `install` is no config key
     assert result.returncode == 0 and "hydra_bash_completion" in result.stdout, result.stderr[-2000:]
