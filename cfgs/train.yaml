@@ -44,5 +44,6 @@ hydra:
     dir: ${run_dir:${resume},runs/${now:%Y.%m.%d}/${now:%H%M%S}_${slug:${task.name}}_${aux.name}_s${seed}}
   sweep:
     dir: runs/sweeps/${now:%Y.%m.%d}_${now:%H%M%S}
-    # not the job number: a grid extended later (aux=none,srl -> none,srl,dbc) finds its runs again and resumes them
+    # not the job number: a grid rerun into its sweep dir with more values (aux=none,srl -> none,srl,dbc) resumes
+    # the runs it has (README, Sweeps)
     subdir: ${slug:${task.name}}_${agent.name}_${aux.name}_s${seed}_${digest:${hydra.job.override_dirname}}

@@ -195,13 +195,19 @@ def check_device(name: str) -> None:
 
 
 def _remove_empty(run_dir: Path) -> None:
-    """Remove a refused new run's empty directory, and its empty parents below the working directory (Hydra's
-    runs/<date>/), so that a refused config leaves nothing behind."""
-    cwd = Path.cwd().resolve()
-    for path in (run_dir.resolve(), *run_dir.resolve().parents):
-        if path == cwd or cwd not in path.parents or not path.is_dir() or any(path.iterdir()):
+    """Remove a refused new run's directory if it is empty, and the empty folders of Hydra's default runs/ tree
+    above it (runs/<date>/), so that a refused config leaves nothing behind."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if run_dir.is_symlink() or not run_dir.is_dir() or any(run_dir.iterdir()):
+        return
+    run_dir.rmdir()
+    start = Path(HydraConfig.get().runtime.cwd) if HydraConfig.initialized() else Path.cwd()
+    runs = start.absolute() / "runs"  # cfgs/train.yaml's hydra.run.dir and hydra.sweep.dir
+    for parent in run_dir.absolute().parents:
+        if not (parent == runs or runs in parent.parents) or parent.is_symlink() or any(parent.iterdir()):
             return
-        path.rmdir()
+        parent.rmdir()
 
 
 def lock_run_dir(run_dir: Path) -> int:

@@ -35,7 +35,7 @@ def _chosen(overrides: list[Override], groups: list[str]) -> dict[str, list[str]
         if o.key_or_group in groups and not o.is_add() and not o.is_delete():
             try:
                 values = o.sweep_string_iterator() if o.is_sweep_override() else [o.value()]
-                chosen[o.key_or_group] = [str(v) for v in values]
+                chosen[o.key_or_group] = ["null" if v is None else str(v) for v in values]
             except HydraException:  # glob(): Hydra expands it, so this group's keys go unchecked
                 chosen[o.key_or_group] = []
     return chosen

@@ -257,6 +257,14 @@ def test_a_refused_config_leaves_no_empty_run_folders_behind(tmp_path):
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 2 and "agent.batch_size=-1 is invalid" in result.stderr, result.stderr[-2000:]
     assert list(tmp_path.iterdir()) == []  # not even Hydra's runs/<date>/
+    (tmp_path / "runs" / "mine").mkdir(parents=True)
+    outside = tmp_path / "elsewhere" / "r"
+    result = subprocess.run([sys.executable, str(ROOT / "train.py"), *TINY, "agent.batch_size=-1",
+                             f"hydra.run.dir={outside}"], cwd=tmp_path / "runs" / "mine", capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 2 and "agent.batch_size=-1 is invalid" in result.stderr, result.stderr[-2000:]
+    # The run's own empty folder goes wherever it is; other folders stay (runs/mine/ is no part of this run).
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == ["elsewhere", "runs", "runs/mine"]
 
 
 def test_the_values_of_hydras_own_flags_are_not_read_as_keys():
