@@ -174,7 +174,7 @@ def test_corrupt_checkpoint_is_refused_and_kept(trained_run, tmp_path):
     ("replay.capacity=8", "replay.capacity=8 is invalid"),
     ("task=dmc/walker_wakl", "Did you mean: dmc/walker_walk"),
     ("precision=fp8", "precision"),
-    ("belief=gru_schema", "Could not find 'belief/gru_schema'"),  # schemas are no options: it ran belief=none
+    ("belief=gru_schema", "belief=gru_schema is not an option of belief. Its options: gmm, gru, none, set."),
     ("aux.name=dbc", "use aux=dbc"),  # it renamed srl's config and failed on srl's keys
     ("seed=-1", "seed=-1 is invalid"),
     ("task.action_repeat=30", "task.action_repeat=30 is invalid: it must be at most task.episode_frames (20)"),
