@@ -478,6 +478,7 @@ def test_a_resume_keeps_the_logs_up_to_its_checkpoint_frame_in_csv_and_tensorboa
 
 
 def test_second_ctrl_c_stops_at_once():
+    before = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN in a shell's background job
     stop = StopSignals()
     stop.catch()
     try:
@@ -487,7 +488,7 @@ def test_second_ctrl_c_stops_at_once():
             os.kill(os.getpid(), signal.SIGINT)
     finally:
         stop.release()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_checkpoint_of_another_run_is_resumed_with_a_warning(tmp_path, capsys):
