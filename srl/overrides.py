@@ -32,7 +32,7 @@ def _chosen(overrides: list[Override], groups: list[str]) -> dict[str, list[str]
     chosen = {k: [str(v)] for entry in OmegaConf.load(CFG_DIR / "train.yaml").defaults
               if isinstance(entry, DictConfig) for k, v in entry.items() if k in groups}
     for o in overrides:
-        if o.key_or_group in groups and not o.is_add() and not o.is_delete():
+        if o.key_or_group in groups:  # additions and deletions are not among check_keys' overrides
             try:
                 values = o.sweep_string_iterator() if o.is_sweep_override() else [o.value()]
                 chosen[o.key_or_group] = ["null" if v is None else str(v) for v in values]
@@ -41,16 +41,18 @@ def _chosen(overrides: list[Override], groups: list[str]) -> dict[str, list[str]
     return chosen
 
 
-def _refuse_option(group: str, name: str, names: list[str]) -> NoReturn:
+def _did_you_mean(name: str, names: list[str], prefix: str) -> str:
     close = difflib.get_close_matches(name, names, n=3, cutoff=0.6)
-    hint = f"Did you mean {' or '.join(f'{group}={c}' for c in close)}? " if close else ""
-    fail(f"{group}={name} is not an option of {group}. {hint}Its options: {', '.join(names)}.")
+    return f"Did you mean {' or '.join(prefix + c for c in close)}? " if close else ""
+
+
+def _refuse_option(group: str, name: str, names: list[str]) -> NoReturn:
+    fail(f"{group}={name} is not an option of {group}. {_did_you_mean(name, names, f'{group}=')}Its options: "
+         f"{', '.join(names)}.")
 
 
 def _refuse(key: str, prefix: str, name: str, where: str, names: list[str]) -> NoReturn:
-    close = difflib.get_close_matches(name, names, n=3, cutoff=0.6)
-    hint = f"Did you mean {' or '.join(prefix + c for c in close)}? " if close else ""
-    fail(f"{key} is not a key of {where}. {hint}Its keys: {', '.join(sorted(names))}.")
+    fail(f"{key} is not a key of {where}. {_did_you_mean(name, names, prefix)}Its keys: {', '.join(sorted(names))}.")
 
 
 def _overrides(args: list[str], additions: bool = False) -> list[Override]:
