@@ -50,6 +50,18 @@ def keep_freed_memory() -> bool:
     return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 2**31 - 1))
 
 
+def emulated_bf16_warning(precision: str, device: torch.device) -> str | None:
+    """A warning for precision=bf16 on an x86 CPU with neither AMX nor AVX512-BF16, else None."""
+    if precision != "bf16" or device.type != "cpu" or platform.machine().lower() not in ("x86_64", "amd64"):
+        return None
+    # torch.cpu's private probes are what inductor asks too; oneDNN without either unit converts bf16 to fp32 and
+    # back around every kernel (an Ice Lake here: bf16 matmul 32 GFLOP/s against fp32's 272, updates 3.1x as long).
+    if torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported():
+        return None
+    return ("precision=bf16, but this CPU has neither AMX nor AVX512-BF16, so bf16 is emulated: an update takes "
+            "about 3x as long as in fp32 (python -m srl.bench --quick times both here). Use precision=fp32 here.")
+
+
 def make_adam(params: Iterable[Tensor], lr: float) -> torch.optim.Adam:
     """Adam with the fused kernel (one pass over parameters, grads and moments; CPU and CUDA)."""
     return torch.optim.Adam(params, lr=lr, fused=True)

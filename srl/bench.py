@@ -27,7 +27,7 @@ from typing import Any, Callable
 import torch
 from torch.utils.flop_counter import FlopCounterMode, conv_flop_count
 
-from srl.agent import DrQV2Agent, keep_freed_memory, resolve_device
+from srl.agent import DrQV2Agent, emulated_bf16_warning, keep_freed_memory, resolve_device
 from srl.config import AgentConfig, DynamicsConfig, TaskConfig
 from srl.losses import REGISTRY
 from srl.nets import Encoder, conv_relu
@@ -350,10 +350,10 @@ def main() -> None:
         args.updates = 4 if default("updates") else args.updates
         args.warmup = 1 if default("warmup") else args.warmup
         args.env_steps = min(args.env_steps, 100)
-        # Short episodes: frames/s is logged once per episode. One precision, bf16, unless --precision names them.
+        # Short episodes: frames/s is logged once per episode. One precision, unless --precision names them.
         args.e2e_frames = 500 if default("e2e_frames") else args.e2e_frames
         episode_frames, seed_frames = 250, 500
-        e2e_precisions = ["bf16"] if default("precision") else e2e_precisions
+        e2e_precisions = None if default("precision") else e2e_precisions
 
     from srl.envs.bench import env_fps, env_fps_vs_reference, paired_ratio
     from srl.envs.registry import canonical, task_names
@@ -365,6 +365,9 @@ def main() -> None:
     print(f"torch {torch.__version__}, {where}")
     peaks = {"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)}
     print(f"matmul peak (2048², this run): fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
+    if slow := emulated_bf16_warning("bf16", torch.device(device)):
+        print(f"note: {slow}")
+    e2e_precisions = e2e_precisions or [max(peaks, key=peaks.get)]  # --quick: the faster matmul of this run
     compiles = {"off": [False], "on": [True], "both": [False, True]}[args.compile]
     precisions, auxes = args.precision.split(","), args.aux.split(",")
     rows = [isolated("time_updates", aux=aux, precision=precision, batch_size=args.batch, updates=args.updates,

@@ -229,7 +229,7 @@ def lock_run_dir(run_dir: Path) -> int:
 
 def train(cfg: DictConfig, run_dir: Path) -> None:
     """Train in run_dir (a new run, a rerun or a resume); every failure exits with one paragraph and the fix."""
-    from srl.agent import NonFiniteError
+    from srl.agent import NonFiniteError, emulated_bf16_warning, resolve_device
     from srl.atomic import atomic_write_text
     from srl.checkpoint import CheckpointError
     from srl.envs.registry import needs_gl
@@ -242,6 +242,8 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
     trainer = lock = None
     try:
         config, text = resolve_run(cfg, run_dir)
+        if slow := emulated_bf16_warning(config.precision, resolve_device(config.device)):
+            print(f"warning: {slow}", file=sys.stderr)
         lock = lock_run_dir(run_dir)
         if needs_gl(config.task.suite):
             setup_gl(config.render.backend)

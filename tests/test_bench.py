@@ -1,4 +1,5 @@
 """srl.bench as a user runs it: its FLOP counts, timing rows (timings are not asserted), the device it names."""
+import re
 import subprocess
 import sys
 
@@ -69,3 +70,14 @@ def test_env_benchmark_of_a_meta_rl_family_runs_without_a_reference():
     assert out.returncode == 0, out.stderr[-2000:]
     assert "env frames/s dmc/cheetah_vel" in out.stdout and "render.fast=true" in out.stdout
     assert "reference" not in out.stdout
+
+
+def test_quick_runs_end_to_end_in_the_precision_with_the_faster_matmul():
+    """bf16 is emulated on a CPU without AMX or AVX512-BF16 (matmuls 8x slower than fp32): --quick measures, picks."""
+    out = subprocess.run([sys.executable, "-m", "srl.bench", "--quick", "--env-steps", "0", "--env-task", "gridworld/7",
+                          "--e2e-frames", "300", "--aux", "none", "--batch", "2", "--updates", "1", "--warmup", "0"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    peaks = re.search(r"fp32 (\d+) GFLOP/s, bf16 (\d+) GFLOP/s", out.stdout)
+    faster = "fp32" if int(peaks[1]) >= int(peaks[2]) else "bf16"
+    assert re.findall(r"end-to-end training frames/s gridworld/7 batch 2 (\w+) ", out.stdout) == [faster]

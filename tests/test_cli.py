@@ -210,6 +210,17 @@ def test_run_from_an_older_srl_resumes_in_place(trained_run, tmp_path):
     assert changed.returncode == 2 and "compile: False (run) vs True (now)" in changed.stderr, changed.stderr
 
 
+def test_bf16_where_this_cpu_emulates_it_is_warned_of_at_start(tmp_path):
+    import torch
+
+    from srl.agent import emulated_bf16_warning
+
+    result = run("train.py", *TINY, "precision=bf16", "num_train_frames=20", "num_eval_episodes=0",
+                 f"hydra.run.dir={tmp_path / 'r'}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert ("bf16 is emulated" in result.stderr) == (emulated_bf16_warning("bf16", torch.device("cpu")) is not None)
+
+
 def test_help_says_which_groups_are_options():
     train = run("train.py", "aux=dbc", "--help").stdout
     assert f"aux: {', '.join(sorted(LOSSES))}" in train and "schema/* hold each option's dataclass schema" in train

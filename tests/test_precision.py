@@ -153,3 +153,20 @@ def test_compile_is_refused_with_drm():
     with pytest.raises(ValueError, match="compile=True is invalid.*agent=drm"):
         TrainConfig(agent=DrMConfig(), aux={"name": "none"}, task=TaskConfig(name="gridworld/5"),
                     belief={"name": "none"}, imagine={"name": "none"}, compile=True)
+
+
+@pytest.mark.parametrize("amx, avx512_bf16, machine, device, warns", [
+    (False, False, "x86_64", "cpu", True),
+    (True, False, "x86_64", "cpu", False),
+    (False, True, "x86_64", "cpu", False),
+    (False, False, "aarch64", "cpu", False),  # no such probes there: nothing to say
+    (False, False, "x86_64", "cuda", False),
+])
+def test_bf16_on_a_cpu_without_amx_or_avx512_bf16_is_warned_of(monkeypatch, amx, avx512_bf16, machine, device, warns):
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+    monkeypatch.setattr(agent_module.platform, "machine", lambda: machine)
+    message = agent_module.emulated_bf16_warning("bf16", torch.device(device))
+    assert (message is not None) == warns
+    assert message is None or "precision=fp32" in message
+    assert agent_module.emulated_bf16_warning("fp32", torch.device(device)) is None
