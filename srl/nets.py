@@ -7,12 +7,16 @@ from torch import Tensor, nn
 
 
 def shift_crop(obs: Tensor, shift: Tensor, pad: int) -> Tensor:
-    """Crop of the replicate-padded image at integer offsets shift (B, 2) = (dx, dy) in [0, 2·pad]; stays uint8."""
+    """Crop of the replicate-padded image at integer offsets shift (B, 2) = (dx, dy) in [0, 2·pad]; stays uint8, in
+    channels_last (the layout the encoder reads)."""
     b, c, h, w = obs.shape
     rows = (torch.arange(h, device=obs.device) + shift[:, 1:2] - pad).clamp(0, h - 1)  # (B, H)
     cols = (torch.arange(w, device=obs.device) + shift[:, 0:1] - pad).clamp(0, w - 1)  # (B, W)
-    index = (rows[:, :, None] * w + cols[:, None, :]).reshape(b, 1, h * w).expand(b, c, h * w)
-    return obs.reshape(b, c, h * w).gather(2, index).reshape(b, c, h, w)
+    pixel = (torch.arange(b, device=obs.device)[:, None, None] * (h * w) + rows[:, :, None] * w + cols[:, None, :])
+    # Whole pixels (C bytes) from an NHWC copy, rather than single bytes gathered in NCHW and then changed to NHWC
+    # by the encoder: with the encoder's float conversion, 25 against 33 ms at batch 256, 9 channels (paired).
+    nhwc = obs.permute(0, 2, 3, 1).reshape(b * h * w, c)
+    return nhwc.index_select(0, pixel.flatten()).view(b, h, w, c).permute(0, 3, 1, 2)
 
 
 def random_shift(obs: Tensor, pad: int = 4) -> Tensor:
@@ -90,7 +94,8 @@ class Encoder(nn.Module):
         device = obs.device.type
         # The convs run in the autocast dtype themselves (conv_relu casts weights to the input's dtype), so go
         # straight from uint8 to it. The layout change is done on the uint8 bytes: measured faster than fusing
-        # it into the conversion (for bf16) or converting first (a transpose of 2-4x more bytes).
+        # it into the conversion (for bf16) or converting first (a transpose of 2-4x more bytes). Augmented batches
+        # come in channels_last already (shift_crop).
         dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else torch.float32
         x = obs.contiguous(memory_format=torch.channels_last).to(dtype)
         h = conv_relu(x, weight, bias, first.stride[0])

@@ -25,7 +25,7 @@ def test_integer_crop_equals_grid_sample():
     shift[2] = torch.tensor([8, 0])
     ours = shift_crop(obs, shift, pad=4)
     reference = grid_sample_shift(obs.to(torch.float64), shift, pad=4)
-    assert ours.dtype == torch.uint8
+    assert ours.dtype == torch.uint8 and ours.is_contiguous(memory_format=torch.channels_last)  # the encoder's layout
     assert torch.equal(ours.to(torch.float64), reference.round())
     assert (ours.to(torch.float64) - reference).abs().max() < 1e-6
 
