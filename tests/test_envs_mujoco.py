@@ -235,10 +235,25 @@ SMOKE = """
 """
 
 
+# A Gymnasium-based suite, closed as train.py and eval.py close theirs: its closed contexts must not be freed again
+# at exit (mujoco's OSMesa context did, after its module was torn down).
+SMOKE_CLOSED = """
+    from srl.config import RenderConfig, TaskConfig
+    from srl.envs import make_env, task_preset
+    env = make_env(TaskConfig(**{**task_preset("metaworld/reach"), "episode_frames": 4, "image_size": 32}),
+                   RenderConfig(), 0)
+    obs, _ = env.reset(seed=0)
+    assert obs.std() > 5
+    env.close()
+    import os; print(os.environ["MUJOCO_GL"])
+"""
+
+
+@pytest.mark.parametrize("script", [SMOKE, SMOKE_CLOSED], ids=["dmc-unclosed", "metaworld-closed"])
 @pytest.mark.parametrize("backend", ["egl", "osmesa"])
-def test_backend_smoke_clean_exit(backend):
-    # The env is not closed on purpose: exit must still free GL contexts without a traceback.
-    out = _run(SMOKE, MUJOCO_GL=backend)
+def test_backend_smoke_clean_exit(backend, script):
+    # The dmc env is not closed on purpose: exit must still free GL contexts without a traceback.
+    out = _run(script, MUJOCO_GL=backend)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == backend
     assert "Traceback" not in out.stderr and "Error" not in out.stderr, out.stderr

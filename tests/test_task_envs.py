@@ -1,4 +1,5 @@
 """Meta-RL task envs: PixelEnv.set_task(params) turns an env into one srl.tasks task (from the next reset)."""
+import gc
 import pickle
 
 import numpy as np
@@ -243,8 +244,12 @@ def test_metaworld_ml1_variations_and_ml10_switch():
     push = next(t for t in ml10.tasks("train") if t.params["env_name"] == "push-v3" and t.params["variation"] == 3)
     env.unwrapped.set_task(push.params)
     assert pixel._env is old  # not before the next reset
-    frame, _ = env.reset(seed=0)
+    env.reset(seed=0)
     assert closed and pixel._env is not old and type(pixel._env).__name__ == "SawyerPushEnvV3"
+    del old, old_close
+    gc.collect()  # the old env's render context, once collected, must not free the new env's framebuffers
+    frame, _ = env.reset(seed=0)
+    assert frame.mean() > 50  # not black
     rand_vec = pickle.loads(mw.resolve(push.params).data)["rand_vec"]
     np.testing.assert_allclose(pixel._env._target_pos[:2], rand_vec[-3:-1])  # push sets the goal's height itself
     assert frame.shape == (3, 32, 32) and env.step(np.zeros(4, np.float32))[0].shape == (3, 32, 32)
@@ -252,6 +257,8 @@ def test_metaworld_ml1_variations_and_ml10_switch():
     env.unwrapped.set_task(test_task.params)
     env.reset()
     assert type(pixel._env).__name__ == "SawyerDrawerOpenEnvV3"
+    gc.collect()
+    assert env.step(np.zeros(4, np.float32))[0].mean() > 50
     assert mw.benchmark.cache_info().misses <= 2  # ML1(reach) and ML10 built once each
     env.close()
 

@@ -7,7 +7,7 @@ import numpy as np
 
 from srl.config import RenderConfig, TaskConfig
 from srl.envs.base import PixelEnv
-from srl.envs.mujoco_gym import open_viewer, render_frame
+from srl.envs.mujoco_gym import close_env, open_viewer, render_frame
 
 
 class GymEnv(PixelEnv):
@@ -53,7 +53,7 @@ class GymEnv(PixelEnv):
         return frame
 
     def _free(self) -> None:
-        self._env.close()
+        close_env(self._env)
 
 
 def make(task: TaskConfig, render: RenderConfig, seed: int) -> PixelEnv:

@@ -12,7 +12,7 @@ import numpy as np
 
 from srl.config import RenderConfig, TaskConfig
 from srl.envs.base import PixelEnv
-from srl.envs.mujoco_gym import open_viewer, render_frame
+from srl.envs.mujoco_gym import close_env, open_viewer, render_frame
 
 
 def upright(frame: np.ndarray) -> np.ndarray:
@@ -50,7 +50,7 @@ class MetaWorldEnv(PixelEnv):
         return upright(render_frame(self._env))
 
     def _free(self) -> None:
-        self._env.close()
+        close_env(self._env)
 
 
 @functools.lru_cache(maxsize=4)
@@ -135,7 +135,7 @@ class MetaWorldTaskEnv(MetaWorldEnv):
             task = resolve(self._pending)
             cls = metaworld.ALL_V3_ENVIRONMENTS[task.env_name]
             if type(self._env) is not cls:
-                self._env.close()  # frees its renderer and GL context
+                close_env(self._env)
                 self._env = self._build(cls)
             self._env.set_task(task)
             self._pending = None
