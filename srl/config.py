@@ -15,6 +15,10 @@ def check_value(ok: bool, key: str, value: Any, want: str) -> None:
         raise ValueError(f"config value {key}={value!r} is invalid: it must be {want}.")
 
 
+# The reward modes each suite's envs read; the others (dmc, gym) have dense rewards only (DMC's sparse tasks are tasks).
+REWARD_MODES = {"gridworld": ("sparse", "varibad"), "metaworld": ("dense", "sparse"), "adroit": ("dense", "sparse")}
+
+
 @dataclass
 class TaskConfig:
     """One task of a suite, named `suite/task`, with the suite's settings (SPEC §5)."""
@@ -27,7 +31,7 @@ class TaskConfig:
     episode_frames: int = 1000  # simulator steps per episode (agent steps × action_repeat)
     discount: float = 0.99
     camera: str = ""  # suite default when empty
-    reward_mode: str = "dense"  # dense | sparse (suites that offer both); gridworld also varibad
+    reward_mode: str = "dense"  # dense | sparse | varibad: REWARD_MODES lists each suite's
     num_train_frames: int = 3_100_000
     stddev_init: float = 1.0
     stddev_final: float = 0.1
@@ -44,10 +48,9 @@ class TaskConfig:
         check_value(self.image_size >= 15, "task.image_size", self.image_size,
                "at least 15 (the encoder's four 3×3 convolutions need it)")
         check_value(0.0 < self.discount <= 1.0, "task.discount", self.discount, "in (0, 1]")
-        check_value(self.reward_mode in ("dense", "sparse", "varibad"), "task.reward_mode", self.reward_mode,
-               "dense or sparse (gridworld: sparse or varibad)")
-        check_value(self.reward_mode != "varibad" or self.suite == "gridworld", "task.reward_mode", self.reward_mode,
-               "dense or sparse: varibad is a gridworld reward")
+        modes = REWARD_MODES.get(self.suite, ("dense",))
+        check_value(self.reward_mode in modes, "task.reward_mode", self.reward_mode,
+               f"{' or '.join(modes)} on {self.suite} (the modes its envs read)")
         check_value(self.stddev_init >= self.stddev_final >= 0.0, "task.stddev_final", self.stddev_final,
                "in [0, stddev_init]")
 

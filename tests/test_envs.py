@@ -200,12 +200,19 @@ def test_gridworld_varibad_reward_mode():
         rewards.append(r)
         assert not term and info["success"]
     assert rewards == [pytest.approx(-0.1), 1.0, 1.0, 1.0]
-    with pytest.raises(ValueError, match="varibad is a gridworld reward"):
-        TaskConfig(name="dmc/walker_walk", reward_mode="varibad")
+
+
+
+@pytest.mark.parametrize("name, mode", [("dmc/walker_walk", "varibad"), ("dmc/walker_walk", "sparse"),
+                                        ("gym/InvertedPendulum-v5", "sparse"), ("gridworld/5", "dense"),
+                                        ("metaworld/reach", "varibad")])
+def test_a_reward_mode_the_suites_envs_do_not_read_is_refused(name, mode):
+    with pytest.raises(ValueError, match=f"task.reward_mode='{mode}' is invalid: it must be .* on {name.split('/')[0]}"):
+        TaskConfig(**{**task_preset(name), "reward_mode": mode})
 
 
 def test_frame_stack_newest_last_and_first_repeated():
-    env = make_env(TaskConfig(name="gridworld/5", frame_stack=3, episode_frames=10, action_repeat=1),
+    env = make_env(TaskConfig(name="gridworld/5", reward_mode="sparse", frame_stack=3, episode_frames=10, action_repeat=1),
                    RenderConfig(), seed=0)
     obs, _ = env.reset(seed=0)
     assert obs.shape == (9, 84, 84) and env.frame_shape == (3, 84, 84)

@@ -151,7 +151,7 @@ def test_compiled_networks_match_eager(device):
 
 def test_compile_is_refused_with_drm():
     with pytest.raises(ValueError, match="compile=True is invalid.*agent=drm"):
-        TrainConfig(agent=DrMConfig(), aux={"name": "none"}, task=TaskConfig(name="gridworld/5"),
+        TrainConfig(agent=DrMConfig(), aux={"name": "none"}, task=TaskConfig(name="gridworld/5", reward_mode="sparse"),
                     belief={"name": "none"}, imagine={"name": "none"}, compile=True)
 
 
