@@ -207,13 +207,14 @@ def test_gridworld_varibad_reward_mode():
                                         ("gym/InvertedPendulum-v5", "sparse"), ("gridworld/5", "dense"),
                                         ("metaworld/reach", "varibad")])
 def test_a_reward_mode_the_suites_envs_do_not_read_is_refused(name, mode):
-    with pytest.raises(ValueError, match=f"task.reward_mode='{mode}' is invalid: it must be .* on {name.split('/')[0]}"):
+    suite = name.split("/")[0]
+    with pytest.raises(ValueError, match=f"task.reward_mode='{mode}' is invalid: it must be .* on {suite}"):
         TaskConfig(**{**task_preset(name), "reward_mode": mode})
 
 
 def test_frame_stack_newest_last_and_first_repeated():
-    env = make_env(TaskConfig(name="gridworld/5", reward_mode="sparse", frame_stack=3, episode_frames=10, action_repeat=1),
-                   RenderConfig(), seed=0)
+    env = make_env(TaskConfig(name="gridworld/5", reward_mode="sparse", frame_stack=3, episode_frames=10,
+                              action_repeat=1), RenderConfig(), seed=0)
     obs, _ = env.reset(seed=0)
     assert obs.shape == (9, 84, 84) and env.frame_shape == (3, 84, 84)
     assert np.array_equal(obs[:3], obs[6:]) and np.array_equal(obs[3:6], obs[6:])

@@ -622,5 +622,6 @@ def test_evaluation_policy_options_are_checked():
     with pytest.raises(ValueError, match="meta_repeats=0 is invalid"):
         EvalConfig(checkpoint="run/checkpoint.pt", meta_repeats=0)
     with pytest.raises(ValueError, match="eval_policy='greedy' is invalid: it must be mean or sample"):
-        TrainConfig(agent=AgentConfig(), aux={"name": "none"}, task=TaskConfig(name="gridworld/5", reward_mode="sparse"),
+        TrainConfig(agent=AgentConfig(), aux={"name": "none"},
+                    task=TaskConfig(name="gridworld/5", reward_mode="sparse"),
                     belief={"name": "none"}, imagine={"name": "none"}, eval_policy="greedy")

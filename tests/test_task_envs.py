@@ -1,4 +1,5 @@
 """Meta-RL task envs: PixelEnv.set_task(params) turns an env into one srl.tasks task (from the next reset)."""
+import functools
 import gc
 import pickle
 
@@ -238,15 +239,14 @@ def test_metaworld_ml1_variations_and_ml10_switch():
     env.reset(seed=0)
     assert type(pixel._env).__name__ == "SawyerReachEnvV3"  # the default: ML10's first train env, variation 0
     old, closed = pixel._env, []
-    old_close = old.close
-    old.close = lambda: (closed.append(True), old_close())
+    old.close = functools.partial(lambda close: (closed.append(True), close()), old.close)  # a cycle: gc frees it
     ml10 = make_family("metaworld/ml10", seed=0)
     push = next(t for t in ml10.tasks("train") if t.params["env_name"] == "push-v3" and t.params["variation"] == 3)
     env.unwrapped.set_task(push.params)
     assert pixel._env is old  # not before the next reset
     env.reset(seed=0)
     assert closed and pixel._env is not old and type(pixel._env).__name__ == "SawyerPushEnvV3"
-    del old, old_close
+    del old
     gc.collect()  # the old env's render context, once collected, must not free the new env's framebuffers
     frame, _ = env.reset(seed=0)
     assert frame.mean() > 50  # not black
