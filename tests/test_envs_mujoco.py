@@ -1,5 +1,6 @@
 """MuJoCo suites (dmc, metaworld, adroit, gym/*) and the GL backends; episodes are shortened to stay fast."""
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -275,3 +276,22 @@ def test_missing_backends_give_clear_error():
     for text in ("RenderBackendError", "egl", "osmesa", "libEGL-missing.so.1", "cannot open shared object",
                  "apt-get install libegl1 libgl1-mesa-dri", "apt-get install libosmesa6", "MUJOCO_GL=osmesa"):
         assert text in out.stderr, text
+
+
+@pytest.mark.parametrize("name, camera, cameras", [
+    ("dmc/cartpole_balance", "side", "fixed, lookatcart (by name or by id, 0 to 1)"),
+    ("dmc/cartpole_balance", "9", "fixed, lookatcart (by name or by id, 0 to 1)"),
+    ("metaworld/reach", "nope", "topview, corner, corner2, corner3, corner4, behindGripper, gripperPOV (by name)"),
+    ("metaworld/reach", "2", "topview, corner, corner2"),  # Gymnasium would read an id as a name: the free camera
+    ("adroit/door", "nope", "fixed, vil_camera (by name)"),
+])
+def test_a_camera_the_model_has_not_is_refused_with_its_cameras(name, camera, cameras):
+    with pytest.raises(ValueError, match=rf"task.camera={camera} is not a camera of {name}: use one of "
+                                         rf"{re.escape(cameras)}"):
+        make_env(task(name, image_size=32, camera=camera), RenderConfig(), 0)
+
+
+def test_a_dmc_camera_is_taken_by_name_or_id():
+    frames = [make_env(task("dmc/cartpole_balance", image_size=32, camera=camera), RenderConfig(), 0).reset(seed=0)[0]
+              for camera in ("lookatcart", "1", "0")]
+    assert np.array_equal(frames[0], frames[1]) and not np.array_equal(frames[0], frames[2])

@@ -7,7 +7,7 @@ from dm_control import suite
 
 from srl.config import RenderConfig, TaskConfig
 from srl.envs.base import PixelEnv
-from srl.envs.rendering import fast_scene, make_fast
+from srl.envs.rendering import camera_id, fast_scene, make_fast
 from srl.tasks import CheetahVelocity, make_family
 
 ALIASES = {"cup": "ball_in_cup"}  # DrQ-v2 names ball_in_cup_* as cup_*
@@ -33,7 +33,7 @@ class DMCEnv(PixelEnv):
         spec = self._env.action_spec()
         self._low, self._high = spec.minimum.astype(np.float32), spec.maximum.astype(np.float32)
         physics = self._env.physics
-        self._camera = int(task.camera or 0)
+        self._camera = camera_id(physics.model.ptr, task.camera or "0", task.name)
         if render.fast:
             make_fast(physics.model.ptr)
         # The off-screen buffer sized to the image, not the model's 640x480 (4x multisampled): the same pixels,

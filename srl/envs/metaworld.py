@@ -13,6 +13,7 @@ import numpy as np
 from srl.config import RenderConfig, TaskConfig
 from srl.envs.base import PixelEnv
 from srl.envs.mujoco_gym import close_env, open_viewer, render_frame
+from srl.envs.rendering import camera_id
 
 
 def upright(frame: np.ndarray) -> np.ndarray:
@@ -25,9 +26,11 @@ class MetaWorldEnv(PixelEnv):
 
     def __init__(self, task: TaskConfig, render: RenderConfig, seed: int) -> None:
         name = task.name.split("/", 1)[1]
-        self._env = gym.make("Meta-World/MT1", env_name=f"{name}-v3", seed=seed, camera_name=task.camera or "corner2",
+        camera = task.camera or "corner2"
+        self._env = gym.make("Meta-World/MT1", env_name=f"{name}-v3", seed=seed, camera_name=camera,
                              render_mode="rgb_array", width=task.image_size, height=task.image_size,
                              max_episode_steps=task.episode_frames, disable_env_checker=True)
+        camera_id(self._env.unwrapped.model, camera, task.name, ids=False)  # Gymnasium takes names
         # SawyerXYZEnv raises once curr_path_length passes max_path_length (500): allow longer episodes.
         self._env.unwrapped.max_path_length = max(task.episode_frames, self._env.unwrapped.max_path_length)
         self._sparse = task.reward_mode == "sparse"
@@ -97,7 +100,7 @@ class MetaWorldTaskEnv(MetaWorldEnv):
 
     def __init__(self, task: TaskConfig, render: RenderConfig, seed: int) -> None:
         # Rendered as MetaWorldEnv: the task's camera (corner2), rotated upright, image_size square.
-        self._camera = task.camera or "corner2"
+        self._camera, self._task_name = task.camera or "corner2", task.name
         self._image_size, self._fast = task.image_size, render.fast
         self._episode_frames = task.episode_frames
         self._sparse = task.reward_mode == "sparse"
@@ -115,6 +118,7 @@ class MetaWorldTaskEnv(MetaWorldEnv):
         # SawyerXYZEnv raises once curr_path_length passes max_path_length (500): allow longer episodes.
         env.max_path_length = max(self._episode_frames, env.max_path_length)
         env.seed(self._env_seed)
+        camera_id(env.model, self._camera, self._task_name, ids=False)
         # ML1/ML10 hide the goal from the state: hide its marker sites from the pixels too (objects still show).
         for i in range(env.model.nsite):
             if "goal" in (mujoco.mj_id2name(env.model, mujoco.mjtObj.mjOBJ_SITE, i) or ""):

@@ -115,6 +115,20 @@ def setup_gl(backend: str = "auto") -> str:
         f"Install the Debian packages that provide one:\n{fixes}")
 
 
+def camera_id(model: mujoco.MjModel, camera: str, task: str, ids: bool = True) -> int:
+    """The id of `camera`, the name of one of model's cameras or (ids) its id; a ValueError naming them otherwise
+    (MuJoCo would render an unknown name silently from its free camera)."""
+    import mujoco
+
+    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) or str(i) for i in range(model.ncam)]
+    if camera in names:
+        return names.index(camera)
+    if ids and camera.isdigit() and int(camera) < model.ncam:
+        return int(camera)
+    by_id = f" (by name or by id, 0 to {model.ncam - 1})" if ids else " (by name)"
+    raise ValueError(f"task.camera={camera} is not a camera of {task}: use one of {', '.join(names)}{by_id}.")
+
+
 def make_fast(model: mujoco.MjModel) -> None:
     """Drop multisampling; must run before the model's GL context is made (MSAA is fixed then)."""
     model.vis.quality.offsamples = 0
