@@ -15,7 +15,7 @@ if TYPE_CHECKING:  # annotations only: at run time the functions that need them 
     import gymnasium as gym
 
     from srl.agent import DrQV2Agent
-    from srl.config import EvalConfig, TrainConfig
+    from srl.config import EvalConfig, TaskConfig, TrainConfig
 
 
 class UserError(Exception):
@@ -294,6 +294,26 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
             os.close(lock)
 
 
+def other_task(trained: TaskConfig, name: str) -> TaskConfig:
+    """eval.py task=name: its preset, with the task settings the run changed from its own task's preset (image size,
+    reward mode, action repeat, ...) kept, and named on stderr."""
+    from dataclasses import asdict
+
+    from srl.config import TaskConfig
+    from srl.envs.registry import task_preset
+
+    own = asdict(TaskConfig(**task_preset(trained.name)))
+    kept = {key: value for key, value in asdict(trained).items() if key != "name" and own[key] != value}
+    if kept:
+        print(f"note: task={name} keeps the run's {', '.join(f'task.{k}={v}' for k, v in kept.items())}.",
+              file=sys.stderr)
+    try:
+        return TaskConfig(**{**task_preset(name), **kept})
+    except ValueError as e:
+        raise ValueError(f"{e} (task={name} keeps the settings the run changed from {trained.name}'s preset; "
+                         f"evaluate on a task that takes them)") from e
+
+
 def evaluate(cfg: DictConfig) -> dict:
     """Run episodes from a checkpoint; print a JSON summary and write it to `out` (eval.json beside the checkpoint)."""
     import torch
@@ -322,10 +342,7 @@ def evaluate(cfg: DictConfig) -> dict:
         check_payload(payload, path)
         train_cfg = config_from_yaml(payload["config"])
         if cfg.task is not None and cfg.task != train_cfg.task.name:
-            from srl.config import TaskConfig
-            from srl.envs.registry import task_preset
-
-            train_cfg.task = TaskConfig(**task_preset(cfg.task))
+            train_cfg.task = other_task(train_cfg.task, cfg.task)
         train_cfg.device = cfg.device
         applies = ("meta_tasks", "meta_repeats") if train_cfg.is_meta else ("episodes",)
         ignored = [f"{k}={getattr(cfg, k)}" for k in ("episodes", "meta_tasks", "meta_repeats")

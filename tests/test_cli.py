@@ -84,9 +84,18 @@ def test_eval_prints_and_writes_summary(trained_run, tmp_path):
 
 
 def test_eval_refuses_checkpoint_of_another_shape(trained_run):
-    result = run("eval.py", f"checkpoint={trained_run / 'checkpoint.pt'}", "task=gridworld/7", "episodes=1")
+    result = run("eval.py", f"checkpoint={trained_run / 'checkpoint.pt'}", "task=dmc/cartpole_balance", "episodes=1")
     assert result.returncode != 0
-    assert "observations (3, 32, 32)" in result.stderr and "(3, 84, 84)" in result.stderr
+    assert "observations (3, 32, 32)" in result.stderr and "(9, 32, 32)" in result.stderr
+
+
+def test_eval_on_another_task_keeps_the_task_settings_the_run_changed(trained_run, tmp_path):
+    out = tmp_path / "g7.json"
+    result = run("eval.py", f"checkpoint={trained_run / 'checkpoint.pt'}", "task=gridworld/7", "episodes=1",
+                 f"out={out}")
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "task=gridworld/7 keeps the run's task.image_size=32." in result.stderr  # TINY's; 84 in the preset
+    assert json.loads(out.read_text())["task"] == "gridworld/7"
 
 
 def test_rerun_of_complete_run_changes_nothing(trained_run):
