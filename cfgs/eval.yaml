@@ -10,6 +10,7 @@ episodes: 10
 video: false
 task: null  # evaluate on another task with the same observation and action shapes
 device: auto
+backend: auto  # auto | egl | osmesa: how MuJoCo renders here (the run's render.backend is not used; same pixels)
 seed: 0  # seeds the env and the policy's draws (policy=sample): a rerun gives the same scores
 meta_tasks: 0  # meta-RL checkpoints: tasks per split (0 = all), all rollouts reported
 meta_repeats: 1  # meta-RL checkpoints: meta-episodes per task

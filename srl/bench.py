@@ -320,7 +320,7 @@ def main() -> None:
         print_conv_layers(args.precision.split(","), args.batch, _device(parser, args.device))
         return
 
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m srl.bench", description=__doc__)
     parser.add_argument("--quick", action="store_true",
                         help="fewer updates, env steps, short e2e (about 3 min on an idle 2-core CPU)")
     parser.add_argument("--aux", default="none,srl,dbc")

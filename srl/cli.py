@@ -69,7 +69,8 @@ def _check_resume(args: list[str]) -> None:
                and not a.startswith("hydra.")]
     if ignored:
         fail(f"resume={resume[0]} continues that run with its own config.yaml, so {' '.join(ignored)} would be "
-             f"ignored. Drop them to resume (only {'= and '.join(RESUME_OVERRIDES)}= may change), or start a new run "
+             f"ignored. Drop them to resume (only {', '.join(k + '=' for k in RESUME_OVERRIDES)} may change), or "
+             f"start a new run "
              f"with them.")
 
 
@@ -86,10 +87,14 @@ def _with_resume_overrides(text: str, cfg: DictConfig) -> str:
     if not given:
         return text
     stored = typed_config(text)  # parses it (a hand-edited file may not); config_from_yaml validates it later
-    changes = {key: cfg[key] for key in given if stored[key] != cfg[key]}
+    changes = {key: OmegaConf.select(cfg, key) for key in given
+               if OmegaConf.select(stored, key) != OmegaConf.select(cfg, key)}
     if not changes:
         return text
-    return OmegaConf.to_yaml(OmegaConf.merge(OmegaConf.create(text), changes))
+    merged = OmegaConf.create(text)
+    for key, value in changes.items():
+        OmegaConf.update(merged, key, value)
+    return OmegaConf.to_yaml(merged)
 
 
 def _task_choices(args: list[str]) -> list[str]:
@@ -134,7 +139,7 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[TrainConfig, str]:
             if changed:
                 raise UserError(f"{run_dir} already holds a run with a different config ({'; '.join(changed)}). "
                                 f"Choose a new run directory, or resume it unchanged with resume={run_dir} (which "
-                                f"may also set {' and '.join(key + '=' for key in RESUME_OVERRIDES)}).")
+                                f"may also set {', '.join(key + '=' for key in RESUME_OVERRIDES)}).")
         config = config_from_yaml(text)
         check_device(config.device)
         if config.is_meta:
@@ -264,7 +269,8 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
         # Only once the checkpoint has loaded: a resume refused above leaves config.yaml as it was.
         if existed and text != (old := (run_dir / "config.yaml").read_text()):  # resume= with RESUME_OVERRIDES
             was, now = OmegaConf.create(old), OmegaConf.create(text)
-            changed = ", ".join(f"{key}={now[key]}" for key in RESUME_OVERRIDES if was.get(key) != now.get(key))
+            changed = ", ".join(f"{key}={OmegaConf.select(now, key)}" for key in RESUME_OVERRIDES
+                                if OmegaConf.select(was, key) != OmegaConf.select(now, key))
             atomic_write_text(run_dir / "config.yaml", text)
             print(f"note: {run_dir / 'config.yaml'} now records {changed}, given with resume=.", file=sys.stderr)
         trainer.train()
@@ -343,7 +349,7 @@ def evaluate(cfg: DictConfig) -> dict:
         train_cfg = config_from_yaml(payload["config"])
         if cfg.task is not None and cfg.task != train_cfg.task.name:
             train_cfg.task = other_task(train_cfg.task, cfg.task)
-        train_cfg.device = cfg.device
+        train_cfg.device, train_cfg.render.backend = cfg.device, cfg.backend  # where it runs now, same pixels
         applies = ("meta_tasks", "meta_repeats") if train_cfg.is_meta else ("episodes",)
         ignored = [f"{k}={getattr(cfg, k)}" for k in ("episodes", "meta_tasks", "meta_repeats")
                    if k not in applies and getattr(cfg, k) != getattr(EvalConfig, k)]

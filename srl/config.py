@@ -270,7 +270,8 @@ class TrainConfig:
 
 
 AGENT_SCHEMAS: dict[str, type] = {"drqv2": AgentConfig, "drm": DrMConfig}
-RESUME_OVERRIDES = ("device", "num_train_frames")  # what `resume=` may change: where the run goes on, how long
+# What `resume=` may change: where the run goes on (EGL and OSMesa render the same pixels), how long.
+RESUME_OVERRIDES = ("device", "render.backend", "num_train_frames")
 
 
 def register_configs(extra_tasks: tuple[str, ...] = ()) -> None:
@@ -386,6 +387,7 @@ class EvalConfig:
     video: bool = False
     task: Optional[str] = None
     device: str = "auto"
+    backend: str = "auto"  # auto | egl | osmesa, not the run's render.backend: both render the same pixels
     seed: int = 0  # the env and the policy's draws
     meta_tasks: int = 0  # meta-RL checkpoints: tasks per split (0 = every task)
     meta_repeats: int = 1  # meta-RL checkpoints: meta-episodes per task (more than 1 matters with policy=sample)
@@ -400,6 +402,7 @@ class EvalConfig:
     def __post_init__(self) -> None:
         check_value(self.device == "auto" or self.device.split(":")[0] in ("cpu", "cuda"), "device", self.device,
                "auto, cpu or cuda[:N]")
+        check_value(self.backend in ("auto", "egl", "osmesa"), "backend", self.backend, "auto, egl or osmesa")
         check_value(self.episodes > 0, "episodes", self.episodes, "a positive integer")
         check_value(0 <= self.seed < SEED_LIMIT, "seed", self.seed, f"in [0, {SEED_LIMIT})")
         check_value(self.meta_tasks >= 0, "meta_tasks", self.meta_tasks, "zero or positive")

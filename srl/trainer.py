@@ -227,6 +227,10 @@ class Trainer:
             self.replay.delete_files_older_than_loaded()
             # Rollouts stored after the checkpoint keep their meta-episode ids: new ids start after them.
             self.meta_episode = max(self.meta_episode, self.replay.max_meta_id() + 1)
+        elif payload.get("replay_next_index", 0) > 0:
+            print("warning: this run has replay.save=false, so its replay was not stored and updates go on from an "
+                  "empty buffer, which changes the experiment (replay.save=true keeps it for a resume).",
+                  file=sys.stderr)
         tqdm.write(f"resumed from {payload['path']} at frame {self.frame} (episode {self.episode}, "
                    f"{len(self.replay)} transitions in the replay)")
 

@@ -81,3 +81,10 @@ def test_quick_runs_end_to_end_in_the_precision_with_the_faster_matmul():
     peaks = re.search(r"fp32 (\d+) GFLOP/s, bf16 (\d+) GFLOP/s", out.stdout)
     faster = "fp32" if int(peaks[1]) >= int(peaks[2]) else "bf16"
     assert re.findall(r"end-to-end training frames/s gridworld/7 batch 2 (\w+) ", out.stdout) == [faster]
+
+
+def test_env_bench_help_describes_it_and_runs_nothing():
+    out = subprocess.run([sys.executable, "-m", "srl.envs.bench", "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "usage: python -m srl.envs.bench" in out.stdout
+    assert "No options" in " ".join(out.stdout.split())
+    assert "frames/s)" not in out.stdout  # the table's header: no benchmark ran

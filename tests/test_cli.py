@@ -390,12 +390,29 @@ def test_resume_extends_a_run_and_moves_it_to_another_device(trained_run, tmp_pa
     config = (run_dir / "config.yaml").read_text()
     assert "\ndevice: auto\n" in config and "\nnum_train_frames: 300\n" in config
     (run_dir / "config.yaml").write_text(config.replace("device: auto", "device: cuda:0"))  # a GPU node's run
-    result = run("train.py", f"resume={run_dir}", "num_train_frames=400", "device=cpu")
+    result = run("train.py", f"resume={run_dir}", "num_train_frames=400", "device=cpu", "render.backend=osmesa")
     assert result.returncode == 0, result.stderr[-2000:]
-    assert "saved under another config" not in result.stderr  # the two keys resume= may change
+    assert "saved under another config" not in result.stderr  # the keys resume= may change
     assert int(float(rows(run_dir / "eval.csv")[-1]["frame"])) == 400
     recorded = (run_dir / "config.yaml").read_text()
-    assert recorded == config.replace("device: auto", "device: cpu").replace("frames: 300\n", "frames: 400\n")
+    assert recorded == config.replace("device: auto", "device: cpu").replace("frames: 300\n", "frames: 400\n").replace(
+        "render:\n  backend: auto", "render:\n  backend: osmesa")
+
+
+def test_eval_renders_with_its_own_backend_not_the_runs(trained_run, tmp_path):
+    """A run trained under render.backend=egl, evaluated where MUJOCO_GL=osmesa: the same pixels, so it goes on."""
+    import torch
+
+    payload = torch.load(trained_run / "checkpoint.pt", weights_only=True)
+    assert "render:\n  backend: auto" in payload["config"]
+    payload["config"] = payload["config"].replace("render:\n  backend: auto", "render:\n  backend: egl")
+    torch.save(payload, tmp_path / "egl.pt")
+    env = {**os.environ, "MUJOCO_GL": "osmesa"}
+    for backend in ([], ["backend=osmesa"]):
+        result = subprocess.run([sys.executable, str(ROOT / "eval.py"), f"checkpoint={tmp_path / 'egl.pt'}",
+                                 "task=dmc/cartpole_balance", *backend], capture_output=True, text=True, cwd=ROOT,
+                                env=env, timeout=300)
+        assert result.returncode == 2 and "observations (3, 32, 32)" in result.stderr, result.stderr[-2000:]
 
 
 def test_changed_config_in_existing_run_is_refused(trained_run):

@@ -1,4 +1,5 @@
 """Registry, names, frame stacking and the gridworld (no OpenGL needed)."""
+import os
 import subprocess
 import sys
 
@@ -77,6 +78,23 @@ def test_mujoco_gl_values_mujoco_does_not_know_or_that_contradict_render_backend
         setup_gl()
     monkeypatch.setenv("DISPLAY", ":0")
     assert setup_gl() == "glfw"
+    monkeypatch.setenv("MUJOCO_GL", "glx")  # mujoco's other windowed backend
+    assert setup_gl() == "glx"
+
+
+def test_mujoco_gl_is_read_as_mujoco_reads_it_and_a_broken_one_is_named(monkeypatch):
+    from srl.envs import rendering
+
+    monkeypatch.setenv("MUJOCO_GL", "EGL")  # mujoco lower-cases it
+    monkeypatch.setenv("PYOPENGL_PLATFORM", "osmesa")  # stale: mujoco's EGL import would refuse it
+    assert setup_gl() == "egl" and os.environ["PYOPENGL_PLATFORM"] == "egl"
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    monkeypatch.setitem(rendering.LIBRARIES, "osmesa", "libOSMesa-missing.so.8")
+    monkeypatch.setattr(rendering, "_WORKS", set())
+    with pytest.raises(rendering.RenderBackendError, match=r"MUJOCO_GL=osmesa is set, but osmesa cannot create a "
+                                                           r"context here \(libOSMesa-missing.so.8: .*apt-get install "
+                                                           r"libosmesa6\), or unset MUJOCO_GL"):
+        setup_gl()
 
 
 def test_presets():

@@ -136,6 +136,15 @@ def test_resuming_without_the_replay_warns_that_the_experiment_changes(tmp_path,
     assert "holds none of the episodes the checkpoint's replay had" in capsys.readouterr().err
 
 
+def test_resuming_a_run_that_stores_no_replay_warns_that_the_experiment_changes(tmp_path, capsys):
+    run_dir = tmp_path / "r"
+    train(run_dir, "replay.save=false")
+    assert not (run_dir / "replay").exists()
+    capsys.readouterr()
+    train(run_dir, "replay.save=false")
+    assert "this run has replay.save=false, so its replay was not stored" in capsys.readouterr().err
+
+
 def test_resume_drops_the_videos_of_evaluations_after_the_checkpoint(tmp_path):
     run_dir = tmp_path / "r"
     train(run_dir)

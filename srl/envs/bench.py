@@ -156,6 +156,10 @@ def paired_ratio(fps: dict[str, list[float]], name: str) -> float:
 
 def main() -> None:
     """`python -m srl.envs.bench`: frames/s of one task per suite under each GL backend, standard and fast."""
+    import argparse
+
+    argparse.ArgumentParser(prog="python -m srl.envs.bench", description=f"{main.__doc__.split(': ', 1)[1]} "
+                            f"Tasks: {', '.join(TASKS)}. No options; a few minutes on a 2-core CPU.").parse_args()
     columns = [(b, f) for b in ("egl", "osmesa") for f in (False, True)]
     print(f"{'task':24s}" + "".join(f"{b + (' fast' if f else ''):>14s}" for b, f in columns) + "   (frames/s)")
     for task in TASKS:

@@ -14,6 +14,8 @@ BACKENDS = ("egl", "osmesa")
 LIBRARIES = {"egl": "libEGL.so.1", "osmesa": "libOSMesa.so.8"}
 PACKAGES = {"egl": "libegl1 libgl1-mesa-dri", "osmesa": "libosmesa6"}
 PROBE_TIMEOUT_S = 20.0
+WINDOWED = ("glfw", "glx")  # mujoco's on-screen backends: they need a display
+_WORKS: set[str] = set()  # backends probed in this process (each env's setup_gl would probe again)
 
 # Creates a real context through ctypes only: ~0.1 s, no mujoco or PyOpenGL import.
 _PROBE = r"""
@@ -85,20 +87,29 @@ def _set(backend: str) -> str:
 
 def setup_gl(backend: str = "auto") -> str:
     """Choose MUJOCO_GL (and PYOPENGL_PLATFORM to match) before mujoco is imported; returns the backend."""
-    chosen = os.environ.get("MUJOCO_GL")
-    if chosen:  # the user's (or an earlier call's) choice wins, if mujoco knows it
-        if chosen not in (*BACKENDS, "glfw"):
-            raise RenderBackendError(f"MUJOCO_GL={chosen} is not a backend mujoco knows (egl, osmesa, glfw). Unset "
-                                     f"it to let srl choose (EGL, then OSMesa), or set MUJOCO_GL=egl or osmesa.")
+    given = os.environ.get("MUJOCO_GL")
+    if given:  # the user's (or an earlier call's) choice wins, if mujoco knows it
+        chosen = given.lower()  # as mujoco reads it
+        if chosen not in (*BACKENDS, *WINDOWED):
+            raise RenderBackendError(f"MUJOCO_GL={given} is not a backend mujoco knows (egl, osmesa, glfw, glx). "
+                                     f"Unset it to let srl choose (EGL, then OSMesa), or set MUJOCO_GL=egl or osmesa.")
         if backend not in ("auto", chosen):
-            raise RenderBackendError(f"render.backend={backend} asks for {backend}, but MUJOCO_GL={chosen} is set and "
+            raise RenderBackendError(f"render.backend={backend} asks for {backend}, but MUJOCO_GL={given} is set and "
                                      f"mujoco obeys it. Unset MUJOCO_GL, or use render.backend=auto or {chosen}.")
-        if chosen == "glfw" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-            raise RenderBackendError("MUJOCO_GL=glfw renders through a window and needs a display, but neither "
+        if chosen in WINDOWED and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise RenderBackendError(f"MUJOCO_GL={given} renders through a window and needs a display, but neither "
                                      "DISPLAY nor WAYLAND_DISPLAY is set. On a headless machine set MUJOCO_GL=egl "
                                      "or osmesa, or unset it to let srl choose.")
-        os.environ.setdefault("PYOPENGL_PLATFORM", chosen)
-        return chosen
+        if chosen in WINDOWED:
+            os.environ.setdefault("PYOPENGL_PLATFORM", chosen)
+            return chosen
+        if chosen not in _WORKS and (error := probe(chosen)) is not None:
+            raise RenderBackendError(f"MUJOCO_GL={given} is set, but {chosen} cannot create a context here "
+                                     f"({LIBRARIES[chosen]}: {error}). Install it (apt-get install "
+                                     f"{PACKAGES[chosen]}), or unset MUJOCO_GL to let srl choose (EGL, then OSMesa).")
+        _WORKS.add(chosen)
+        # mujoco refuses a PYOPENGL_PLATFORM other than its backend (a stale one from another tool, say).
+        return _set(chosen)
     if "mujoco" in sys.modules:
         raise RenderBackendError("setup_gl() must run before mujoco is imported: mujoco reads MUJOCO_GL at import.")
     tried = BACKENDS if backend == "auto" else (backend,)
@@ -106,6 +117,7 @@ def setup_gl(backend: str = "auto") -> str:
     for name in tried:
         error = probe(name)
         if error is None:
+            _WORKS.add(name)
             return _set(name)
         errors[name] = error
     report = "\n".join(f"  {name} ({LIBRARIES[name]}): {err}" for name, err in errors.items())
