@@ -70,8 +70,7 @@ def _check_resume(args: list[str]) -> None:
     if ignored:
         fail(f"resume={resume[0]} continues that run with its own config.yaml, so {' '.join(ignored)} would be "
              f"ignored. Drop them to resume (only {', '.join(k + '=' for k in RESUME_OVERRIDES)} may change), or "
-             f"start a new run "
-             f"with them.")
+             f"start a new run with them.")
 
 
 def _with_resume_overrides(text: str, cfg: DictConfig) -> str:
