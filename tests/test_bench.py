@@ -1,5 +1,4 @@
 """srl.bench as a user runs it: its FLOP counts, timing rows (timings are not asserted), the device it names."""
-import re
 import subprocess
 import sys
 
@@ -72,15 +71,23 @@ def test_env_benchmark_of_a_meta_rl_family_runs_without_a_reference():
     assert "reference" not in out.stdout
 
 
-def test_quick_runs_end_to_end_in_the_precision_with_the_faster_matmul():
+@pytest.mark.parametrize("fp32, bf16, faster", [(272.0, 32.0, "fp32"), (300.0, 1500.0, "bf16")])
+def test_quick_runs_end_to_end_in_the_precision_with_the_faster_matmul(monkeypatch, capsys, fp32, bf16, faster):
     """bf16 is emulated on a CPU without AMX or AVX512-BF16 (matmuls 8x slower than fp32): --quick measures, picks."""
-    out = subprocess.run([sys.executable, "-m", "srl.bench", "--quick", "--env-steps", "0", "--env-task", "gridworld/7",
-                          "--e2e-frames", "300", "--aux", "none", "--batch", "2", "--updates", "1", "--warmup", "0"],
-                         capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-2000:]
-    peaks = re.search(r"fp32 (\d+) GFLOP/s, bf16 (\d+) GFLOP/s", out.stdout)
-    faster = "fp32" if int(peaks[1]) >= int(peaks[2]) else "bf16"
-    assert re.findall(r"end-to-end training frames/s gridworld/7 batch 2 (\w+) ", out.stdout) == [faster]
+    row = dict(aux="none", batch=2, compiled=False, median_s=1.0, iqr_s=0.0, warmup_s=0.0, gflop=1.0, gflops=1.0,
+               peak_rss_mib=1.0, peak_device_mib=None)
+    monkeypatch.setattr(bench, "isolated", lambda function, **kw: {**row, "precision": kw["precision"]}
+                        if function == "time_updates" else {"none": 1.0})
+    monkeypatch.setattr(bench, "matmul_peak", lambda dtype, device: fp32 if dtype == torch.float32 else bf16)
+    monkeypatch.setattr(bench, "keep_freed_memory", lambda: False)
+    ran = []
+    monkeypatch.setattr(bench, "end_to_end_fps", lambda task, frames, batch, precision, *a: ran.append(precision)
+                        or (1.0, 1.0))
+    monkeypatch.setattr(sys, "argv", ["srl.bench", "--quick", "--env-steps", "0", "--env-task", "gridworld/7",
+                                      "--aux", "none", "--batch", "2"])
+    bench.main()
+    assert ran == [faster]
+    assert f"gridworld/7 batch 2 {faster} " in capsys.readouterr().out
 
 
 def test_env_bench_help_describes_it_and_runs_nothing():
