@@ -51,7 +51,17 @@ def prepare_hydra(argv: list[str]) -> None:
     OmegaConf.register_new_resolver("slug", _slug, replace=True)
     OmegaConf.register_new_resolver("digest", _digest, replace=True)
     register_configs(tuple(extra))
+    _share_config_store()
     check_keys(argv[1:])
+
+
+def _share_config_store() -> None:
+    """Let Hydra's per-lookup deep copies of its config repository share the ConfigStore singleton."""
+    from hydra.core.config_store import ConfigStore
+
+    # Hydra deep-copies the repository, and with it the store of ~200 preset nodes, for every group it lists: --help
+    # lists ~130 (19.5 s). Composing never writes to the store, so one shared instance is the same config.
+    ConfigStore.__deepcopy__ = lambda self, memo: self
 
 
 def _check_resume(args: list[str]) -> None:
