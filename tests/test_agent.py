@@ -105,12 +105,22 @@ def test_aux_loss_gets_its_context_and_weight_and_the_model_its_inputs(monkeypat
 
 def test_actor_does_not_train_encoder(monkeypatch):
     agent = tiny_agent()
-    monkeypatch.setattr(agent, "critic_opt", torch.optim.SGD(agent.critic.parameters(), lr=0.0))
-    monkeypatch.setattr(agent, "encoder_opt", torch.optim.SGD(agent.encoder.parameters(), lr=0.0))
-    before = copy.deepcopy(agent.encoder.state_dict())
+    encoder_params = list(agent.encoder.parameters())
+    real_step, actor_steps = agent._step, []
+
+    def spy(loss, opts, params):
+        if agent.actor_opt in opts:
+            # No path from the actor loss to the encoder (h is detached), and no encoder step beside the actor's.
+            grads = torch.autograd.grad(loss, encoder_params, retain_graph=True, allow_unused=True)
+            actor_steps.append((opts, params, grads))
+        return real_step(loss, opts, params)
+
+    monkeypatch.setattr(agent, "_step", spy)
     agent.update(tiny_batch(), step=0)
-    for k, v in agent.encoder.state_dict().items():
-        assert torch.equal(v, before[k])
+    [(opts, params, grads)] = actor_steps
+    assert opts == [agent.actor_opt]
+    assert not {id(p) for p in params} & {id(p) for p in encoder_params}
+    assert all(g is None for g in grads)
 
 
 def test_non_finite_update_is_skipped_and_counted():

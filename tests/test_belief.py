@@ -155,6 +155,15 @@ def test_loss_is_finite_and_trains_head_and_decoder(name, decoder):
     assert grads and all(torch.isfinite(g).all() for g in grads)
     if decoder:
         assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.decoder.parameters())
+        # The reconstruction alone (no regulariser) must reach the head through the belief samples.
+        torch.manual_seed(3)
+        quiet = {"cat_coef": 0.0, "occ_coef": 0.0} if name == "gmm" else {}
+        head = make_belief(REGISTRY[name][0](name=name, **{**SMALL.get(name, {}), **quiet}, decoder=True,
+                                             n_prefixes=4, kl_weight=0.0), D, A, "dmc")
+        head.loss(seq, mask)[0].backward()
+        decoder_params = {id(p) for p in head.decoder.parameters()}
+        own = [p.grad for p in head.parameters() if id(p) not in decoder_params and p.grad is not None]
+        assert own and sum(g.abs().sum() for g in own) > 0
 
 
 @pytest.mark.parametrize("name", HEADS)

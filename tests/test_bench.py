@@ -50,23 +50,16 @@ def test_cuda_without_a_cuda_build_fails_clearly(command):
     assert "sees no CUDA device" in out.stderr and "--device cpu" in out.stderr
 
 
-def test_quick_keeps_what_the_command_line_sets():
-    """--quick shortens the defaults only: --e2e-frames 0 still skips the end-to-end run, --precision still holds."""
-    out = subprocess.run([sys.executable, "-m", "srl.bench", "--quick", "--env-steps", "0", "--e2e-frames", "0",
-                          "--aux", "none", "--precision", "fp32", "--batch", "2", "--updates", "1", "--warmup", "0"],
-                         capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-2000:]
-    rows = [line for line in out.stdout.splitlines() if line.startswith("| none |")]
-    assert len(rows) == 1 and "| fp32 | 2 |" in rows[0]
-    assert "end-to-end" not in out.stdout
-
-
-def test_env_benchmark_of_a_meta_rl_family_runs_without_a_reference():
-    """dmc/cheetah_vel is no dm_control task, so there is no DrQ-v2 loop to run beside it: srl's env alone."""
+def test_quick_keeps_what_the_command_line_sets_and_benches_a_meta_rl_family_without_a_reference():
+    """--quick shortens the defaults only: --e2e-frames 0 still skips the end-to-end run, --precision still holds.
+    dmc/cheetah_vel is no dm_control task, so there is no DrQ-v2 loop to run beside it: srl's env alone."""
     out = subprocess.run([sys.executable, "-m", "srl.bench", "--quick", "--env-task", "dmc/cheetah_vel", "--env-steps",
                           "10", "--e2e-frames", "0", "--aux", "none", "--precision", "fp32", "--batch", "2",
                           "--updates", "1", "--warmup", "0"], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
+    rows = [line for line in out.stdout.splitlines() if line.startswith("| none |")]
+    assert len(rows) == 1 and "| fp32 | 2 |" in rows[0]
+    assert "end-to-end" not in out.stdout
     assert "env frames/s dmc/cheetah_vel" in out.stdout and "render.fast=true" in out.stdout
     assert "reference" not in out.stdout
 

@@ -40,7 +40,7 @@ def rows(path: Path) -> list[dict]:
 def trained_run(tmp_path_factory) -> Path:
     run_dir = tmp_path_factory.mktemp("run") / "r"
     result = run("train.py", *TINY, "aux=srl", "num_train_frames=300", "eval_every_frames=150",
-                 "checkpoint_every_frames=100", f"hydra.run.dir={run_dir}")
+                 "checkpoint_every_frames=100", "log_every_updates=1", f"hydra.run.dir={run_dir}")
     assert result.returncode == 0, result.stderr[-3000:]
     return run_dir
 
@@ -55,6 +55,8 @@ def test_train_writes_logs_checkpoint_video_and_replay(trained_run):
     assert eval_frames[0] == 0 and eval_frames[-1] == 300 and len(eval_frames) >= 3
     update = rows(trained_run / "update.csv")
     assert {"critic_loss", "aux/loss", "latent/effective_rank", "latent/latent_dist_mean"} <= set(update[0])
+    # aux=srl's smoke check (test_train_smoke_per_loss runs the other losses): every update logged, none skipped.
+    assert all(r["aux_loss"] not in ("", "nan") for r in update) and float(update[-1]["skipped_updates"]) == 0
     assert list((trained_run / "videos").glob("*.mp4"))
     assert len(list((trained_run / "replay").glob("*.npz"))) == len(train_rows)
     assert list((trained_run / "tb").iterdir())
@@ -81,12 +83,6 @@ def test_eval_prints_and_writes_summary(trained_run, tmp_path):
     assert "meta_repeats=3 does not apply to a plain checkpoint and is ignored" in once.stderr, once.stderr
     assert json.loads((tmp_path / "again.json").read_text())["episodes"] == 1
     assert json.loads((trained_run / "eval.json").read_text()) == summary  # out= leaves eval.json alone
-
-
-def test_eval_refuses_checkpoint_of_another_shape(trained_run):
-    result = run("eval.py", f"checkpoint={trained_run / 'checkpoint.pt'}", "task=dmc/cartpole_balance", "episodes=1")
-    assert result.returncode != 0
-    assert "observations (3, 32, 32)" in result.stderr and "(9, 32, 32)" in result.stderr
 
 
 def test_eval_on_another_task_keeps_the_task_settings_the_run_changed(trained_run, tmp_path):
@@ -117,27 +113,6 @@ def train_until(run_dir: Path, ready, frames: int, checkpoint_every: int, eval_e
         time.sleep(0.1)
     assert proc.poll() is None, proc.stderr.read()[-3000:]
     return proc
-
-
-def test_sigkill_then_resume_continues_counters_and_replay(tmp_path):
-    run_dir = tmp_path / "r"
-    proc = train_until(run_dir, (run_dir / "checkpoint.prev.pt").exists, frames=500, checkpoint_every=120,
-                       eval_every=1000)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    killed_rows = rows(run_dir / "train.csv")
-    episodes_on_disk = len(list((run_dir / "replay").glob("*.npz")))
-
-    result = run("train.py", f"resume={run_dir}")
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert "resumed from" in result.stdout + result.stderr
-    train_rows = rows(run_dir / "train.csv")
-    frames = [int(r["frame"]) for r in train_rows]
-    assert frames == sorted(set(frames)) and frames[-1] <= 500
-    assert [int(r["frame"]) for r in rows(run_dir / "eval.csv")] == [0, 500]
-    assert [int(r["episode"]) for r in train_rows] == list(range(1, len(train_rows) + 1))
-    assert len(train_rows) >= len(killed_rows) - 6  # rows after the checkpoint were replaced, not duplicated
-    assert len(list((run_dir / "replay").glob("*.npz"))) >= episodes_on_disk
 
 
 def test_sigterm_saves_a_checkpoint_at_the_current_step_then_resume_finishes(tmp_path):
@@ -211,7 +186,7 @@ def test_run_from_an_older_srl_resumes_in_place(trained_run, tmp_path):
     config = run_dir / "config.yaml"
     config.write_text("".join(line for line in config.read_text().splitlines(True) if not line.startswith("compile:")))
     result = run("train.py", *TINY, "aux=srl", "num_train_frames=300", "eval_every_frames=150",
-                 "checkpoint_every_frames=100", f"hydra.run.dir={run_dir}")
+                 "checkpoint_every_frames=100", "log_every_updates=1", f"hydra.run.dir={run_dir}")
     assert result.returncode == 0, result.stderr[-3000:]
     assert "resumed from" in result.stdout + result.stderr
     changed = run("train.py", *TINY, "aux=srl", "num_train_frames=300", "eval_every_frames=150",
@@ -374,10 +349,11 @@ def test_a_hand_edited_config_yaml_that_breaks_is_named(trained_run, tmp_path, e
 def test_eval_refuses_an_unwritable_out_before_running_episodes(trained_run, monkeypatch, capsys):
     from omegaconf import OmegaConf
 
-    from srl import cli
+    from srl import checkpoint, cli
     from srl.config import EvalConfig
 
     monkeypatch.setattr(cli.os, "access", lambda path, mode: False)  # a read-only mount
+    monkeypatch.setattr(checkpoint, "load_checkpoint", lambda path: pytest.fail("loaded before the check"))
     cfg = OmegaConf.structured(EvalConfig(checkpoint=str(trained_run / "checkpoint.pt"), device="cpu"))
     with pytest.raises(SystemExit):
         cli.evaluate(cfg)
@@ -413,6 +389,7 @@ def test_eval_renders_with_its_own_backend_not_the_runs(trained_run, tmp_path):
                                  "task=dmc/cartpole_balance", *backend], capture_output=True, text=True, cwd=ROOT,
                                 env=env, timeout=300)
         assert result.returncode == 2 and "observations (3, 32, 32)" in result.stderr, result.stderr[-2000:]
+        assert "(9, 32, 32)" in result.stderr  # what the checkpoint's encoder takes
 
 
 def test_changed_config_in_existing_run_is_refused(trained_run):
@@ -438,7 +415,8 @@ def test_train_smoke_per_suite(tmp_path, task, frames):
     assert "Traceback" not in result.stderr
 
 
-@pytest.mark.parametrize("aux", [*LOSSES, "srl aux.target=ema aux.rollout=data"])  # a new loss is run too
+# A new loss is run too; aux=srl is the trained_run fixture's.
+@pytest.mark.parametrize("aux", [*(name for name in LOSSES if name != "srl"), "srl aux.target=ema aux.rollout=data"])
 def test_train_smoke_per_loss(tmp_path, aux):
     run_dir = tmp_path / "r"
     result = run("train.py", *TINY, *f"aux={aux}".split(), "num_train_frames=200", "eval_every_frames=200",

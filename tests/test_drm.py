@@ -247,8 +247,9 @@ def test_state_dict_round_trip_as_plain_data(tmp_path):
 
 
 def test_config_range_checks():
-    for bad in ({"max_perturb_factor": 0.1}, {"lambda_mode": "fixed"}, {"expectile": 1.0}, {"dormant_every": 0}):
-        with pytest.raises(ValueError):
+    for bad, key in (({"max_perturb_factor": 0.1}, "max_perturb_factor"), ({"lambda_mode": "fixed"}, "lambda_mode"),
+                     ({"expectile": 1.0}, "expectile"), ({"dormant_every": 0}, "dormant_every")):
+        with pytest.raises(ValueError, match=f"agent[.][a-z_/]*{key}="):
             DrMConfig(**bad)
 
 

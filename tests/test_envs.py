@@ -64,6 +64,7 @@ def test_walker_tasks_set_drqv2s_agent_defaults_and_the_command_line_still_wins(
 def test_mujoco_gl_values_mujoco_does_not_know_or_that_contradict_render_backend_are_refused(monkeypatch):
     from srl.envs.rendering import RenderBackendError
 
+    monkeypatch.delenv("PYOPENGL_PLATFORM", raising=False)  # restored afterwards: setup_gl("egl") sets it
     monkeypatch.setenv("MUJOCO_GL", "foo")
     with pytest.raises(RenderBackendError, match="MUJOCO_GL=foo is not a backend mujoco knows"):
         setup_gl()

@@ -491,7 +491,7 @@ def test_meta_evaluation_repeats_meta_episodes_and_forwards_the_policy_mode():
 # Every registered head trains; these add the imaginers and the heads' other modes.
 HEAD_RUNS = {name: [f"belief={name}"] for name, (_, head) in BELIEF_HEADS.items() if head is not None} | {
              "rl2": ["belief=gru", "belief.decoder=false"],
-             "gmm": ["belief=gmm", "belief.n_subtasks=4"], "gru-ldm": ["belief=gru", "imagine=ldm"],
+             "gmm": ["belief=gmm", "belief.n_subtasks=4"], "gru-ldm": ["belief=gru", "imagine=ldm", "imagine.n_mix=3"],
              "gmm-sdvt": ["belief=gmm", "belief.n_subtasks=4", "imagine=sdvt"],
              "drm-gru": ["agent=drm", "belief=gru", "agent.dormant_every=2"],
              "gru-ldm-state": ["belief=gru", "imagine=ldm", "imagine.collect=0.5", "belief.input=state"],
@@ -503,11 +503,9 @@ def test_every_registered_imaginer_has_a_training_run():
     assert set(IMAGINERS) - {"none"} <= named, "add a run of the new imaginer (with a head it suits) to HEAD_RUNS"
 
 
-@pytest.mark.parametrize("heads", HEAD_RUNS.values(), ids=HEAD_RUNS.keys())
-def test_each_head_trains_and_evaluates_per_rollout(tmp_path, heads):
-    run_dir = tmp_path / "run"
-    result = run(str(ROOT / "train.py"), *TINY, *heads, f"hydra.run.dir={run_dir}", cwd=tmp_path)
-    assert result.returncode == 0, result.stderr[-2000:]
+@pytest.mark.parametrize("name", HEAD_RUNS)
+def test_each_head_trains_and_evaluates_per_rollout(tmp_path, head_run, name):
+    heads, run_dir = HEAD_RUNS[name], head_run(name)
     header = (run_dir / "update.csv").read_text().splitlines()[0]
     assert "belief/belief_loss" in header
     assert ("belief/state_rec" in header) == ("belief.state_coef=1" in heads)
@@ -523,7 +521,7 @@ def test_each_head_trains_and_evaluates_per_rollout(tmp_path, heads):
     assert len(summary["test"]["return"]) == len(summary["test"]["success"]) == 2
     assert 0 <= summary["test"]["never_solved"] <= 7
     assert summary["episode_reward"] == summary["test"]["return"][-1]
-    if heads == HEAD_RUNS["gru"]:  # viz=true has no belief to act with: refused before anything is written
+    if name == "gru":  # viz=true has no belief to act with: refused before anything is written
         (run_dir / "eval.json").unlink()
         result = run(str(ROOT / "eval.py"), f"checkpoint={run_dir / 'checkpoint.pt'}", "viz=true", cwd=tmp_path)
         assert result.returncode != 0 and "does not take a meta-RL checkpoint" in result.stderr

@@ -12,6 +12,7 @@ import copy
 import pytest
 import torch
 import torch.nn.functional as F
+from torch.utils._python_dispatch import TorchDispatchMode
 
 import srl.agent as agent_module
 from srl.agent import DrQV2Agent
@@ -34,13 +35,32 @@ def test_fused_conv_relu_matches_conv_then_relu(stride):
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
 
 
+class ConvBackwardMasks(TorchDispatchMode):
+    """Records the output mask (input, weight, bias) of every convolution_backward call."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.masks: list[list[bool]] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func is torch.ops.aten.convolution_backward.default:
+            self.masks.append(list(args[-1]))
+        return func(*args, **(kwargs or {}))
+
+
 def test_fused_conv_relu_skips_the_image_gradient():
-    x = torch.randn(2, 9, 9, 9)  # an image: no gradient wanted
-    w = torch.randn(4, 9, 3, 3, requires_grad=True)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 9, 9, 9, generator=g)  # an image: no gradient wanted
+    w = torch.randn(4, 9, 3, 3, generator=g, requires_grad=True)
     b = torch.zeros(4, requires_grad=True)
-    out = conv_relu(x, w, b, 1)
-    out.sum().backward()
-    assert x.grad is None and w.grad is not None and b.grad is not None
+    grad_out = torch.randn(2, 4, 7, 7, generator=g)
+    with ConvBackwardMasks() as seen:
+        got = torch.autograd.grad(conv_relu(x, w, b, 1), (w, b), grad_out)
+    # Autograd would drop an image gradient that was computed anyway: the kernel must not be asked for it.
+    assert seen.masks == [[False, True, True]]
+    want = torch.autograd.grad(F.relu(F.conv2d(x, w, b)), (w, b), grad_out)
+    for g_ours, g_ref in zip(got, want):
+        torch.testing.assert_close(g_ours, g_ref, rtol=1e-4, atol=1e-4)
 
 
 # The GPU variants run where torch sees CUDA (tests/test_cuda.py has the rest of the GPU checks).

@@ -390,12 +390,15 @@ def test_intervals_shorter_than_action_repeat(tmp_path):
 
 # ------------------------------------------------------------------------------------------------ bad input
 def test_the_gridworld_needs_no_opengl(tmp_path, monkeypatch):
+    import srl.envs as envs
     import srl.envs.rendering as rendering
 
     def no_gl(backend="auto"):
         raise rendering.RenderBackendError("no OpenGL on this machine")
 
+    # make_env calls the name srl.envs imported; the module's own for anything that reaches it there.
     monkeypatch.setattr(rendering, "setup_gl", no_gl)
+    monkeypatch.setattr(envs, "setup_gl", no_gl)
     (tmp_path / "r").mkdir()  # Hydra makes the run directory
     cli.train(composed(), tmp_path / "r")
     assert (tmp_path / "r" / "checkpoint.pt").exists()
@@ -539,12 +542,9 @@ def test_bad_values_are_refused_before_anything_is_written(tmp_path, capsys, ove
     assert [p.name for p in run_dir.iterdir()] == ["notes.txt"]
 
 
-# Errors Hydra raises while composing (a wrong type, an unknown key) never reach srl's code: only a real run shows
-# that they too come without a traceback.
-@pytest.mark.parametrize("override, message", [
-    ("agent.lr=abc", "agent.lr"),
-    ("+foo=1", "foo"),
-])
+# Errors Hydra raises while composing never reach srl's code: only a real run shows that they too come without a
+# traceback (a wrong type: test_cli's agent.batch_size=abc).
+@pytest.mark.parametrize("override, message", [("+foo=1", "foo")])
 def test_bad_input_subprocess(tmp_path, override, message):
     run_dir = tmp_path / "existing"
     run_dir.mkdir()

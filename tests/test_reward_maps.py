@@ -13,7 +13,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 import imaginary_reward_maps as maps  # noqa: E402
 import ldm_mixture_probe as probe  # noqa: E402
 
-from test_meta import TINY, run  # noqa: E402
+from test_meta import run  # noqa: E402
 
 
 def test_reward_maps_are_the_decoder_on_each_belief_and_cell():
@@ -47,12 +47,8 @@ def test_summary_counts_peaks_by_ring_source_and_split():
     np.testing.assert_allclose(s["mixture_peak_reward"], (0.5 + 0.7 + 0.4) / 3)
 
 
-def test_script_reports_a_trained_run_and_refuses_one_without_a_decoder_or_checkpoint(tmp_path):
-    ldm, rl2 = tmp_path / "ldm", tmp_path / "rl2"
-    for run_dir, heads in ((ldm, ["belief=gru", "imagine=ldm", "imagine.n_mix=3"]),
-                           (rl2, ["belief=gru", "belief.decoder=false"])):
-        result = run(str(ROOT / "train.py"), *TINY, *heads, f"hydra.run.dir={run_dir}", cwd=tmp_path)
-        assert result.returncode == 0, result.stderr[-2000:]
+def test_script_reports_a_trained_run_and_refuses_one_without_a_decoder_or_checkpoint(tmp_path, head_run):
+    ldm, rl2 = head_run("gru-ldm"), head_run("rl2")  # n_mix 3; no decoder
     script = str(ROOT / "scripts" / "imaginary_reward_maps.py")
     result = run(script, str(ldm), "--mixtures", "20", "--draws", "4", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-2000:]

@@ -215,6 +215,7 @@ def test_reacher_goal_target_reward_and_hidden():
 def test_metaworld_ml1_variations_and_ml10_switch():
     from srl.envs import metaworld as mw
 
+    mw.benchmark.cache_clear()  # its misses are counted below, whatever earlier tests built
     env = small("metaworld/ml1-reach", frame_stack=2)
     pixel = env.unwrapped
     family = make_family("metaworld/ml1-reach", seed=0)
