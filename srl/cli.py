@@ -167,7 +167,18 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[TrainConfig, str]:
         return config, text
     except (ValueError, OmegaConfBaseException) as e:
         source = f"{stored}: " if stored.is_file() else ""
+        if stored.is_file() and text != (old := stored.read_text()):  # the fault may be in a value given with resume=
+            source = f"{stored} with {_resume_changes(old, text)} from the command line: "
         raise UserError(source + str(e).strip()) from e
+
+
+def _resume_changes(old: str, new: str) -> str:
+    """`key=value, ...` of the RESUME_OVERRIDES whose values differ from the config YAML `old` to `new`."""
+    from srl.config import RESUME_OVERRIDES
+
+    was, now = OmegaConf.create(old), OmegaConf.create(new)
+    return ", ".join(f"{key}={OmegaConf.select(now, key)}" for key in RESUME_OVERRIDES
+                     if OmegaConf.select(was, key) != OmegaConf.select(now, key))
 
 
 def _check_chosen_names(cfg: DictConfig) -> None:
@@ -249,7 +260,6 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
     from srl.envs.registry import needs_gl
     from srl.envs.rendering import RenderBackendError, setup_gl
     from srl.signals import Stopped
-    from srl.config import RESUME_OVERRIDES
     from srl.trainer import CHECKPOINT, PREVIOUS_CHECKPOINT, EnvironmentFault, Trainer  # mujoco: later, by the suites
 
     existed = (run_dir / "config.yaml").exists()
@@ -277,9 +287,13 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
             raise
         # Only once the checkpoint has loaded: a resume refused above leaves config.yaml as it was.
         if existed and text != (old := (run_dir / "config.yaml").read_text()):  # resume= with RESUME_OVERRIDES
-            was, now = OmegaConf.create(old), OmegaConf.create(text)
-            changed = ", ".join(f"{key}={OmegaConf.select(now, key)}" for key in RESUME_OVERRIDES
-                                if OmegaConf.select(was, key) != OmegaConf.select(now, key))
+            changed = _resume_changes(old, text)
+            if trainer.frame > config.frames:
+                trainer.close()
+                raise UserError(f"num_train_frames={config.frames} is below the {trainer.frame} frames {run_dir} "
+                                f"has trained, and resume= does not undo training. Resume with num_train_frames="
+                                f"{trainer.frame} or more (or none), or evaluate an earlier checkpoint; config.yaml "
+                                f"is unchanged.")
             atomic_write_text(run_dir / "config.yaml", text)
             print(f"note: {run_dir / 'config.yaml'} now records {changed}, given with resume=.", file=sys.stderr)
         trainer.train()
@@ -311,19 +325,23 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
 
 def other_task(trained: TaskConfig, name: str) -> TaskConfig:
     """eval.py task=name: its preset, with the task settings the run changed from its own task's preset (image size,
-    reward mode, action repeat, ...) kept, and named on stderr."""
+    reward mode, action repeat, ...) and the run's σ schedule kept, and named on stderr."""
     from dataclasses import asdict
 
     from srl.config import TaskConfig
     from srl.envs.registry import task_preset
 
-    own = asdict(TaskConfig(**task_preset(trained.name)))
-    kept = {key: value for key, value in asdict(trained).items() if key != "name" and own[key] != value}
+    preset = task_preset(name)  # an unknown name fails here, with close matches and nothing added
+    own, new = asdict(TaskConfig(**task_preset(trained.name))), asdict(TaskConfig(**preset))
+    # σ is the agent's schedule, not the task's: policy=sample draws at the σ the run had at the checkpoint's step.
+    schedule = ("stddev_init", "stddev_final", "stddev_duration")
+    kept = {key: value for key, value in asdict(trained).items()
+            if key != "name" and (own[key] != value or key in schedule and new[key] != value)}
     if kept:
         print(f"note: task={name} keeps the run's {', '.join(f'task.{k}={v}' for k, v in kept.items())}.",
               file=sys.stderr)
     try:
-        return TaskConfig(**{**task_preset(name), **kept})
+        return TaskConfig(**{**preset, **kept})
     except ValueError as e:
         raise ValueError(f"{e} (task={name} keeps the settings the run changed from {trained.name}'s preset; "
                          f"evaluate on a task that takes them)") from e
@@ -371,7 +389,7 @@ def evaluate(cfg: DictConfig) -> dict:
                              "meta-RL run, scripts/imaginary_reward_maps.py draws the decoder's reward maps).")
         check_device(cfg.device)
         if needs_gl(train_cfg.task.suite):
-            setup_gl(train_cfg.render.backend)
+            setup_gl(train_cfg.render.backend, key="backend")  # eval.py's own key (the run's is not used)
         from srl.envs import make_env
         from srl.evaluate import run_episodes
         from srl.trainer import agent_from_checkpoint

@@ -48,6 +48,8 @@ class TaskConfig:
         check_value(self.image_size >= 15, "task.image_size", self.image_size,
                "at least 15 (the encoder's four 3×3 convolutions need it)")
         check_value(0.0 < self.discount <= 1.0, "task.discount", self.discount, "in (0, 1]")
+        check_value(not self.camera or self.suite != "gridworld", "task.camera", self.camera,
+                    "empty on gridworld (numpy draws it from above: there is no camera to choose)")
         modes = REWARD_MODES.get(self.suite, ("dense",))
         check_value(self.reward_mode in modes, "task.reward_mode", self.reward_mode,
                f"{' or '.join(modes)} on {self.suite} (the modes its envs read)")

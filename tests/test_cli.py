@@ -94,6 +94,26 @@ def test_eval_on_another_task_keeps_the_task_settings_the_run_changed(trained_ru
     assert json.loads(out.read_text())["task"] == "gridworld/7"
 
 
+def test_another_task_keeps_the_runs_sigma_schedule_and_an_unknown_one_gets_only_its_error(capsys):
+    from dataclasses import replace
+
+    from srl.cli import other_task
+    from srl.config import TaskConfig
+    from srl.envs.registry import UnknownTaskError, task_preset
+
+    run_task = replace(TaskConfig(**task_preset("dmc/cheetah_run")), image_size=32)  # medium: σ over 500k steps
+    walker = TaskConfig(**task_preset("dmc/walker_walk"))  # easy: σ over 100k steps
+    assert walker.stddev_duration != run_task.stddev_duration
+    task = other_task(run_task, "dmc/walker_walk")
+    assert (task.stddev_init, task.stddev_final, task.stddev_duration) == \
+        (run_task.stddev_init, run_task.stddev_final, run_task.stddev_duration)
+    assert task.image_size == 32 and task.episode_frames == walker.episode_frames
+    assert f"task.stddev_duration={run_task.stddev_duration}" in capsys.readouterr().err
+    with pytest.raises(UnknownTaskError) as error:
+        other_task(run_task, "dmc/walker_wakl")
+    assert "keeps the settings" not in str(error.value) and "keeps" not in capsys.readouterr().err
+
+
 def test_rerun_of_complete_run_changes_nothing(trained_run):
     before = (trained_run / "train.csv").read_text()
     result = run("train.py", f"resume={trained_run}")
@@ -282,8 +302,16 @@ def test_resume_takes_the_run_directory_and_no_other_overrides(trained_run):
     assert extra.returncode == 2 and "seed=3 aux=dbc would be ignored" in extra.stderr, extra.stderr
     elsewhere = run("train.py", f"resume={trained_run}", "hydra.run.dir=/tmp/elsewhere", timeout=120)
     assert elsewhere.returncode == 2 and "drop hydra.run.dir" in elsewhere.stderr
-    assert "Traceback" not in file.stderr + extra.stderr + elsewhere.stderr
+    config = (trained_run / "config.yaml").read_text()
+    cut = run("train.py", f"resume={trained_run}", "num_train_frames=100", timeout=120)
+    assert cut.returncode == 2 and "num_train_frames=100 is below the 300 frames" in cut.stderr, cut.stderr
+    device = run("train.py", f"resume={trained_run}", "device=cpu:x", timeout=120)
+    assert device.returncode == 2, device.stderr
+    # The value given on the command line is at fault, not the file.
+    assert f"{trained_run / 'config.yaml'} with device=cpu:x from the command line: device=cpu:x" in device.stderr
+    assert "Traceback" not in file.stderr + extra.stderr + elsewhere.stderr + cut.stderr + device.stderr
     assert sorted(p.name for p in trained_run.iterdir()) == before
+    assert (trained_run / "config.yaml").read_text() == config
 
 
 def test_a_task_alias_chooses_its_task(tmp_path):
@@ -390,6 +418,11 @@ def test_eval_renders_with_its_own_backend_not_the_runs(trained_run, tmp_path):
                                 env=env, timeout=300)
         assert result.returncode == 2 and "observations (3, 32, 32)" in result.stderr, result.stderr[-2000:]
         assert "(9, 32, 32)" in result.stderr  # what the checkpoint's encoder takes
+    refused = subprocess.run([sys.executable, str(ROOT / "eval.py"), f"checkpoint={tmp_path / 'egl.pt'}",
+                              "task=dmc/cartpole_balance", "backend=egl"], capture_output=True, text=True, cwd=ROOT,
+                             env=env, timeout=300)
+    assert refused.returncode == 2 and "error: backend=egl asks for egl, but MUJOCO_GL=osmesa" in refused.stderr
+    assert "use backend=auto or osmesa" in refused.stderr, refused.stderr[-2000:]  # eval.py's key, not the run's
 
 
 def test_changed_config_in_existing_run_is_refused(trained_run):

@@ -284,11 +284,22 @@ def test_missing_backends_give_clear_error():
     ("metaworld/reach", "nope", "topview, corner, corner2, corner3, corner4, behindGripper, gripperPOV (by name)"),
     ("metaworld/reach", "2", "topview, corner, corner2"),  # Gymnasium would read an id as a name: the free camera
     ("adroit/door", "nope", "fixed, vil_camera (by name)"),
+    ("gym/HalfCheetah-v5", "nosuchcam", "track (by name)"),
 ])
 def test_a_camera_the_model_has_not_is_refused_with_its_cameras(name, camera, cameras):
     with pytest.raises(ValueError, match=rf"task.camera={camera} is not a camera of {name}: use one of "
                                          rf"{re.escape(cameras)}"):
         make_env(task(name, image_size=32, camera=camera), RenderConfig(), 0)
+
+
+def test_a_gym_camera_is_rendered_from_and_suites_without_cameras_refuse_one():
+    frames = [make_env(task("gym/HalfCheetah-v5", image_size=32, camera=camera), RenderConfig(fast=True), 0)
+              .reset(seed=0)[0] for camera in ("", "track")]
+    assert not np.array_equal(frames[0], frames[1])  # the model's camera, not the env's default free camera
+    with pytest.raises(ValueError, match="task.camera=side: gym/Pendulum-v1 is not a MuJoCo env"):
+        make_env(task("gym/Pendulum-v1", image_size=32, camera="side"), RenderConfig(), 0)
+    with pytest.raises(ValueError, match="task.camera='top' is invalid: it must be empty on gridworld"):
+        task("gridworld/5", camera="top")
 
 
 def test_a_dmc_camera_is_taken_by_name_or_id():

@@ -8,6 +8,7 @@ import numpy as np
 from srl.config import RenderConfig, TaskConfig
 from srl.envs.base import PixelEnv
 from srl.envs.mujoco_gym import close_env, open_viewer, render_frame
+from srl.envs.rendering import camera_id
 
 
 class GymEnv(PixelEnv):
@@ -34,6 +35,13 @@ class GymEnv(PixelEnv):
             raise ValueError(f"gym/{env_id} has unbounded actions; [-1, 1] cannot be rescaled to them.")
         self._size = size
         self._mujoco = hasattr(self._env.unwrapped, "mujoco_renderer")
+        if task.camera:  # an unknown name would render silently from MuJoCo's free camera
+            if not self._mujoco:
+                self._env.close()
+                raise ValueError(f"task.camera={task.camera}: gym/{env_id} is not a MuJoCo env, so it has no "
+                                 "cameras to choose from; leave task.camera empty.")
+            renderer = self._env.unwrapped.mujoco_renderer
+            renderer.camera_id = camera_id(self._env.unwrapped.model, task.camera, task.name, ids=False)
         if self._mujoco:
             open_viewer(self._env, render.fast)
         super().__init__(space.shape[0], size, task.action_repeat, task.episode_frames, seed)

@@ -85,8 +85,9 @@ def _set(backend: str) -> str:
     return backend
 
 
-def setup_gl(backend: str = "auto") -> str:
-    """Choose MUJOCO_GL (and PYOPENGL_PLATFORM to match) before mujoco is imported; returns the backend."""
+def setup_gl(backend: str = "auto", key: str = "render.backend") -> str:
+    """Choose MUJOCO_GL (and PYOPENGL_PLATFORM to match) before mujoco is imported; returns the backend. `key`: the
+    setting that gave `backend`, as errors name it (eval.py's is `backend`)."""
     given = os.environ.get("MUJOCO_GL")
     if given:  # the user's (or an earlier call's) choice wins, if mujoco knows it
         chosen = given.lower()  # as mujoco reads it
@@ -94,8 +95,8 @@ def setup_gl(backend: str = "auto") -> str:
             raise RenderBackendError(f"MUJOCO_GL={given} is not a backend mujoco knows (egl, osmesa, glfw, glx). "
                                      f"Unset it to let srl choose (EGL, then OSMesa), or set MUJOCO_GL=egl or osmesa.")
         if backend not in ("auto", chosen):
-            raise RenderBackendError(f"render.backend={backend} asks for {backend}, but MUJOCO_GL={given} is set and "
-                                     f"mujoco obeys it. Unset MUJOCO_GL, or use render.backend=auto or {chosen}.")
+            raise RenderBackendError(f"{key}={backend} asks for {backend}, but MUJOCO_GL={given} is set and mujoco "
+                                     f"obeys it. Unset MUJOCO_GL, or use {key}=auto or {chosen}.")
         if chosen in WINDOWED and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             raise RenderBackendError(f"MUJOCO_GL={given} renders through a window and needs a display, but neither "
                                      "DISPLAY nor WAYLAND_DISPLAY is set. On a headless machine set MUJOCO_GL=egl "
