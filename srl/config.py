@@ -347,6 +347,7 @@ def typed_config(text: str) -> DictConfig:
     """The YAML merged into its schemas (a DictConfig): keys it lacks, e.g. from an older srl, get their defaults."""
     import yaml
     from omegaconf import OmegaConf
+    from omegaconf.errors import ConfigKeyError
 
     from srl import belief, losses
 
@@ -379,7 +380,16 @@ def typed_config(text: str) -> DictConfig:
         del raw.belief["embed_dim"]  # runs from before it moved to the recurrent heads' schema carry it
     if "meta" in raw and "bamdp" not in raw.meta:  # runs from before meta.bamdp trained rollouts as episodes
         typed.meta.bamdp = False
-    return OmegaConf.merge(typed, raw)
+    try:
+        return OmegaConf.merge(typed, raw)
+    except ConfigKeyError as e:  # a hand-edited key: OmegaConf's message has no close match
+        from srl.overrides import _did_you_mean
+
+        parent, _, name = e.full_key.rpartition(".")
+        keys = list(OmegaConf.select(typed, parent) if parent else typed)
+        raise ValueError(f"{e.full_key} is not a key of {parent or 'the training config'}. "
+                         f"{_did_you_mean(name, keys, f'{parent}.' if parent else '')}Fix the file or start a new "
+                         f"run directory.") from e
 
 
 @dataclass

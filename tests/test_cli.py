@@ -362,7 +362,9 @@ def test_a_filesystem_without_flock_runs_unguarded(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("edit, message", [("seed: [", "is not valid YAML"),
-                                           ("aux:\n  name: srl2", "aux.name='srl2' is unknown: aux is one of none")])
+                                           ("aux:\n  name: srl2", "aux.name='srl2' is unknown: aux is one of none"),
+                                           ("aux:\n  name: srl\n  horizn: 3",
+                                            "aux.horizn is not a key of aux. Did you mean aux.horizon?")])
 def test_a_hand_edited_config_yaml_that_breaks_is_named(trained_run, tmp_path, edit, message):
     run_dir = tmp_path / "r"
     shutil.copytree(trained_run, run_dir)
