@@ -75,8 +75,11 @@ def _check_resume(args: list[str]) -> None:
         fail(f"resume={resume[0]} is a file: resume takes the run directory, resume={Path(resume[0]).parent}.")
     if any(a.partition("=")[0] == "hydra.run.dir" for a in args):
         fail(f"resume={resume[0]} continues the run in that directory: drop hydra.run.dir.")
-    ignored = [a for a in args if "=" in a and a.partition("=")[0] not in ("resume", *RESUME_OVERRIDES)
-               and not a.startswith("hydra.")]
+    if any(a in ("--cfg", "-c") or a.startswith("--cfg=") for a in args):
+        fail(f"resume={resume[0]} takes its config from {Path(resume[0]) / 'config.yaml'}, which --cfg would not "
+             f"show (it prints what Hydra composes): read that file instead.")
+    ignored = [a for a in args if a.startswith("~") or "=" in a and a.partition("=")[0] not in
+               ("resume", *RESUME_OVERRIDES) and not a.startswith("hydra.")]
     if ignored:
         fail(f"resume={resume[0]} continues that run with its own config.yaml, so {' '.join(ignored)} would be "
              f"ignored. Drop them to resume (only {', '.join(k + '=' for k in RESUME_OVERRIDES)} may change), or "

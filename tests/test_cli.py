@@ -314,6 +314,18 @@ def test_resume_takes_the_run_directory_and_no_other_overrides(trained_run):
     assert (trained_run / "config.yaml").read_text() == config
 
 
+@pytest.mark.parametrize("args, message", [
+    (["~num_eval_episodes"], "so ~num_eval_episodes would be ignored"),  # a deletion has no "="
+    (["--cfg", "job"], "which --cfg would not show"),  # Hydra would print its default composition, not the run's
+])
+def test_resume_refuses_what_it_would_ignore_or_misreport(tmp_path, capsys, args, message):
+    from srl import cli
+
+    with pytest.raises(SystemExit):
+        cli._check_resume([f"resume={tmp_path}", *args])
+    assert message in capsys.readouterr().err
+
+
 def test_a_task_alias_chooses_its_task(tmp_path):
     # The alias picks dmc/cup_catch's preset, so no "task.name renames" refusal: the run gets as far as validation.
     result = run("train.py", "task=dmc/ball_in_cup_catch", "agent.batch_size=-4", f"hydra.run.dir={tmp_path / 'r'}")
