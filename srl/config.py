@@ -246,9 +246,11 @@ class TrainConfig:
         nstep = getattr(self.agent, "nstep", 1)
         check_value(self.meta.window == 0 or self.meta.window >= self.meta.burn_in + nstep, "meta.window",
                self.meta.window, f"0 or at least meta.burn_in + agent.nstep ({self.meta.burn_in + nstep})")
-        meta_steps = self.meta.rollouts * self.task.episode_steps
+        # Two: a whole meta-episode stays stored while the next one is collected (sample_meta draws whole ones).
+        meta_steps = 2 * self.meta.rollouts * self.task.episode_steps
         check_value(self.replay.capacity >= meta_steps, "replay.capacity", self.replay.capacity,
-               f"at least one meta-episode (meta.rollouts × the task's {self.task.episode_steps} steps = {meta_steps})")
+               f"at least two meta-episodes (2 × meta.rollouts × the task's {self.task.episode_steps} steps = "
+               f"{meta_steps})")
         check_value(not self.meta.oracle or self.meta.rollouts > 0, "meta.oracle", self.meta.oracle,
                "false unless meta-episodes are on (meta.rollouts=N)")
         for group in ("belief", "imagine"):

@@ -46,7 +46,10 @@ class ReplayBuffer:
 
     def __init__(self, capacity: int, frame_shape: tuple[int, ...], action_dim: int, frame_stack: int,
                  nstep: int, discount: float, seq_len: int = 0, seq_obs: int = 0,
-                 save_dir: str | os.PathLike | None = None, meta: bool = False, state_dim: int = 0) -> None:
+                 save_dir: str | os.PathLike | None = None, meta: bool = False, state_dim: int = 0,
+                 rollouts: int = 0) -> None:
+        """meta: a meta-RL replay; `rollouts` > 0: a meta-episode is whole with that many rollouts, and sample_meta
+        draws only whole ones (0: every stored one)."""
         if capacity <= 0 or action_dim <= 0 or frame_stack <= 0 or nstep <= 0:
             raise ValueError("capacity, action_dim, frame_stack and nstep must be positive")
         if not 0 <= seq_obs <= seq_len:
@@ -73,7 +76,7 @@ class ReplayBuffer:
             "discount": np.empty(self.num_slots, np.float32),
         }
         # Meta-RL (SPEC §6): each rollout is one episode of the ring; these tie rollouts into meta-episodes.
-        self.meta = meta
+        self.meta, self.rollouts = meta, rollouts
         if meta:
             self._fields.update({name: np.empty(self.num_slots, dtype) for name, dtype in META_FIELDS.items()})
         self._episodes: deque[tuple[int, int, int]] = deque()  # (episode index, first slot, length), oldest first
@@ -202,6 +205,11 @@ class ReplayBuffer:
             new[1:] = (rollout[1:] == 0) | (meta_id[1:] != meta_id[:-1]) | (rollout[1:] != rollout[:-1] + 1)
             self._meta_first = np.flatnonzero(new)  # (num meta-episodes,) position of each one's first episode
             self._meta_count = np.diff(np.append(self._meta_first, len(rollout)))  # its number of rollouts
+            # The newest meta-episode is stored rollout by rollout; until its last one is, its last stored rollout's
+            # end would read as the meta-episode's end (a termination there stopping a BA-MDP target that should
+            # run on into the next rollout). So only whole ones are drawn; one left short by a fault or a stop never is.
+            whole = self._meta_count == self.rollouts if self.rollouts else np.ones(len(self._meta_first), bool)
+            self._meta_whole = np.flatnonzero(whole)  # (whole meta-episodes,) their index into _meta_first
 
     # ---------------------------------------------------------------- size
     def __len__(self) -> int:
@@ -210,6 +218,11 @@ class ReplayBuffer:
     @property
     def num_episodes(self) -> int:
         return len(self._episodes)
+
+    @property
+    def can_sample(self) -> bool:
+        """Whether a batch can be drawn: an episode is stored and, in a meta replay, a whole meta-episode."""
+        return bool(self._episodes) and (not self.meta or len(self._meta_whole) > 0)
 
     @property
     def _num_slots_used(self) -> int:
@@ -297,10 +310,10 @@ class ReplayBuffer:
         if window and window < burn_in + self.nstep:
             raise ValueError(f"sample_meta(window={window}) needs window >= burn_in + nstep = {burn_in + self.nstep}")
         with self._lock:
-            num = len(self._meta_first)
+            num = len(self._meta_whole)
             if num == 0:
-                raise ValueError("sample_meta() before any episode was completed")
-            chosen = rng.choice(num, size=num_meta, replace=num < num_meta)
+                raise ValueError("sample_meta() before any meta-episode was stored whole (all its rollouts)")
+            chosen = self._meta_whole[rng.choice(num, size=num_meta, replace=num < num_meta)]
             rows = []  # per meta-episode: frame (episode, pos) arrays, transition (episode, t, frame) arrays, range
             for m in chosen:
                 episodes = np.arange(self._meta_first[m], self._meta_first[m] + self._meta_count[m])

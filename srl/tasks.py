@@ -28,6 +28,8 @@ ML10_TRAIN = ("reach", "push", "pick-place", "door-open", "drawer-close", "butto
               "peg-insert-side", "window-open", "sweep", "basketball")
 ML10_TEST = ("drawer-open", "door-close", "shelf-place", "sweep-into", "lever-pull")
 METAWORLD_VARIATIONS = 50  # goal/object variations per env and split (metaworld's _N_GOALS)
+# DMC tasks that pay srl's reward, not dm_control's (at most 1 per simulator step): cheetah_vel's −|v − v*|.
+OWN_DMC_REWARDS = frozenset({"dmc/cheetah_vel"})
 
 
 @dataclass(frozen=True)

@@ -119,7 +119,7 @@ class Trainer:
                                    self.action_dim, cfg.task.frame_stack, cfg.agent.nstep, cfg.task.discount,
                                    seq_len=self.agent.seq_len, seq_obs=self.agent.seq_obs,
                                    save_dir=run_dir / "replay" if cfg.replay.save else None, meta=cfg.is_meta,
-                                   state_dim=state_dim)
+                                   state_dim=state_dim, rollouts=cfg.meta.rollouts)
         # Meta-RL (SPEC §6): training tasks of the family, N rollouts each; the belief resets per meta-episode.
         self.family = make_family(cfg.task.name, cfg.seed) if cfg.is_meta else None
         self.meta_episode = 0  # id of the meta-episode being collected
@@ -312,7 +312,7 @@ class Trainer:
                     stop.stop()
                 action = self.agent.act(obs, self.step, eval_mode=False, context=self.belief.context)
                 if self.step >= seed_steps and self.step % cfg.agent.update_every_steps == 0 \
-                        and self.replay.num_episodes > 0:
+                        and self.replay.can_sample:
                     for k, v in self._update().items():
                         pending[k].append(v)
                 try:
@@ -434,7 +434,7 @@ class Trainer:
         """With probability imagine.collect, once updates run, an imaginary task for the new meta-episode (LDM's
         mixture workers): the env keeps the drawn training task's dynamics, the decoder pays the rewards."""
         learner, cfg = self.agent.belief, self.cfg
-        if learner is None or learner.imaginer is None or cfg.imagine.collect == 0 or self.replay.num_episodes == 0 \
+        if learner is None or learner.imaginer is None or cfg.imagine.collect == 0 or not self.replay.can_sample \
                 or self.step < cfg.agent.num_seed_frames // cfg.task.action_repeat:
             return None
         rng = np.random.default_rng([cfg.seed, self.meta_episode, 1])

@@ -20,6 +20,9 @@ STEPS = np.array(list(MOVES.values()))  # (5, 2); index 0 is stay
 TRAIN_STEPS = 800
 DECAY = 0.3  # the last 30% of the steps decay every learning rate linearly to 5%
 TASK_TV, DECODER_TV = 0.08, 0.15  # seed 0 reaches 0.04 and 0.09 (seeds 1–5: ≤ 0.047, ≤ 0.110); uniform 0.369
+# The GRU learns from the ELBO and the task head's cross-entropy together, as the issue sets the check up. From
+# the ELBO alone (the task head reading the detached belief) the same 800 steps reach 0.11–0.17 and 0.13–0.19
+# (seeds 0–5): the decoder's sparse signal makes a slower teacher than the goal label.
 
 
 def meta_episodes(n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:

@@ -193,6 +193,23 @@ def test_dmc_bounds_follow_the_episode_length(tmp_path):
         scores_of([tmp_path])
 
 
+def test_cheetah_vel_pays_its_own_reward_so_its_bounds_are_the_runs_min_and_max(tmp_path):
+    # −|v − v*| per step is at most 0: dm_control's [0, episode frames] would make every score negative.
+    for seed, final_return in enumerate((-600, -400, -200)):
+        write_run(tmp_path, "dmc/cheetah_vel", "gru", seed, [-1000, final_return], extra="meta:\n  rollouts: 2\n")
+    _, _, final = scores_of([tmp_path])
+    np.testing.assert_allclose(final["dmc/cheetah_vel@meta"]["gru"], [0.5, 0.75, 1.0])  # bounds [-1000, -200]
+
+
+def test_a_row_cut_mid_write_is_not_an_evaluation(tmp_path):
+    run = write_run(tmp_path, "dmc/walker_walk", "srl", 0, [0, 100, 200], planned=20_000)
+    eval_csv = run / "eval.csv"
+    eval_csv.write_text(eval_csv.read_text()[:-1] + "\n20000,10000,2,45")  # 456.5, cut after two digits
+    (runs,), grids, final = scores_of([run])
+    assert runs.status == "complete" and grids["dmc/walker_walk"][-1] == 20_000
+    np.testing.assert_allclose(final["dmc/walker_walk"]["srl"], [0.2])  # the 20k row written whole, not 0.045
+
+
 def test_a_duplicate_seed_counts_once(tmp_path):
     task = "dmc/walker_run"
     write_run(tmp_path, task, "srl", 1, [0, 100, 200], name="a")
@@ -267,6 +284,11 @@ def test_a_dotted_group_by_key_splits_an_ablation_into_methods(tmp_path):
     write_run(tmp_path, "dmc/walker_run", "none", 0, [0, 50])
     mixed = compare([tmp_path], tmp_path / "mixed", group_by=("aux", "aux.horizon"), reps=REPS)
     assert "| dmc/walker_run | none | 1 | 0 |" in mixed and "| dmc/walker_run | srl+aux.horizon=1 | 2 | 0, 2 |" in mixed
+    # Grouped by the dotted key alone, it is named by its group's option, not merged with other losses' runs.
+    write_run(tmp_path, "dmc/walker_run", "dbc", 0, [0, 70])
+    alone = compare([tmp_path], tmp_path / "alone", group_by=("aux.horizon",), reps=REPS)
+    assert "| dmc/walker_run | aux=none | 1 | 0 |" in alone and "| dmc/walker_run | aux=dbc | 1 | 0 |" in alone
+    assert "| dmc/walker_run | aux.horizon=1 | 2 | 0, 2 |" in alone and "duplicate" not in alone
     with pytest.raises(CompareError, match="no run's config.yaml has `aux.horizn`"):
         compare([tmp_path], tmp_path / "typo", group_by=("aux", "aux.horizn"), reps=REPS)
 

@@ -106,6 +106,32 @@ def test_bamdp_nstep_runs_across_rollouts_but_never_past_a_meta_episode():
     assert {(int(m), int(s)) for m, s in zip(batch["meta_id"], batch["meta_step"])} == set(truth)
 
 
+def test_a_meta_episode_is_drawn_only_once_all_its_rollouts_are_stored():
+    # Two rollouts per meta-episode. Meta-episode 1 is being collected: its first rollout (3 steps) ended in a
+    # termination, which is a reset inside the meta-episode, not its end; drawn now, its target would stop there.
+    partial = meta_replay(nstep=3, rollouts=2)
+    fill(partial, [(1, 1, [3])], terminated=((1, 2),))
+    assert not partial.can_sample
+    with pytest.raises(ValueError, match="before any meta-episode was stored whole"):
+        partial.sample_meta(1, 8, np.random.default_rng(0))
+    replay = meta_replay(nstep=3, rollouts=2)
+    fill(replay, [(0, 0, [2, 2]), (1, 1, [3])], terminated=((1, 2),))
+    assert replay.can_sample
+    assert set(replay.sample_meta(2, 64, np.random.default_rng(0))["meta_id"].tolist()) == {0}
+    # Its second rollout (frames 20, 21, 22; rewards of steps 3 and 4) makes it whole: the target runs on into it.
+    replay.add_first(frame(20))
+    for step, value in ((3, 21), (4, 22)):
+        replay.add(np.zeros(2, np.float32), float(1000 + step), 1.0, frame(value), task_id=1, meta_id=1, rollout=1,
+                   meta_step=step)
+    replay.end_episode()
+    batch = replay.sample_meta(2, 200, np.random.default_rng(1))
+    first = (batch["meta_id"] == 1) & (batch["meta_step"] == 0)
+    assert first.any()
+    np.testing.assert_allclose(batch["reward"][first, 0], 1000 + 0.5 * 1001 + 0.25 * 1002)
+    np.testing.assert_allclose(batch["discount"][first, 0], 0.125)  # not 0: the termination was a reset
+    assert (batch["next_obs"][first, 0, 0, 0] == 20).all()  # the second rollout's first frame
+
+
 def test_runs_from_before_bamdp_keep_training_rollouts_as_episodes():
     from srl.config import typed_config
 

@@ -528,7 +528,8 @@ def test_no_update_run_is_announced(tmp_path, capsys):
     ("task.discount=1.5", "task.discount=1.5 is invalid"),
     ("replay.prefetch=0", "replay.prefetch=0 is invalid"),
     ("num_eval_episodes=-1", "num_eval_episodes=-1 is invalid"),
-    ("meta.rollouts=4 replay.capacity=60", "at least one meta-episode (meta.rollouts × the task's 20 steps = 80)"),
+    ("meta.rollouts=4 replay.capacity=100",
+     "at least two meta-episodes (2 × meta.rollouts × the task's 20 steps = 160)"),
 ])
 def test_bad_values_are_refused_before_anything_is_written(tmp_path, capsys, override, message):
     run_dir = tmp_path / "existing"
@@ -568,3 +569,12 @@ def test_checkpoint_of_another_architecture_is_refused_naming_it(tmp_path):
     assert "another architecture" in message and "agent.hidden_dim: 32 (checkpoint) vs 48 (run)" in message
     assert re.search(r"actor\.[\w.]+ \(32, 16\) vs \(48, 16\)", message), message  # the tensors, by name
     assert (run_dir / "checkpoint.pt").read_bytes() == (tmp_path / "a" / "checkpoint.pt").read_bytes()
+
+
+def test_a_meta_run_samples_only_whole_meta_episodes(tmp_path):
+    cfg, text = config(tmp_path / "r", "meta.rollouts=3", "belief=gru")
+    trainer = Trainer(cfg, tmp_path / "r", text)
+    try:
+        assert trainer.replay.meta and trainer.replay.rollouts == 3  # not the meta-episode being collected
+    finally:
+        trainer.close()

@@ -11,6 +11,8 @@ import numpy as np
 import pandas as pd
 from omegaconf import OmegaConf
 
+from srl.tasks import OWN_DMC_REWARDS
+
 COLUMNS = {"return": "episode_reward", "success": "success_rate"}
 # Config keys that runs of one method may differ in without changing what they learn (prefixes end in ".").
 BOOKKEEPING = ("seed", "resume", "device", "save_video", "checkpoint_every_frames", "log_every_updates", "wandb.",
@@ -84,7 +86,10 @@ def _read_evals(path: Path, eval_every: int) -> pd.DataFrame:
     missing = {"frame", "episode_reward"} - set(evals.columns)
     if missing:
         raise CompareError(f"{csv} lacks the column(s) {', '.join(sorted(missing))}.")
-    # A row cut short by a crash mid-write has no reward: it is not an evaluation.
+    # A row cut short by a crash mid-write is not an evaluation: it lacks the line break every written row ends
+    # with (its reward may be cut to fewer digits), or its reward.
+    if not csv.read_bytes().endswith(b"\n"):
+        evals = evals.iloc[:-1]
     evals = evals.dropna(subset=["frame", "episode_reward"]).sort_values("frame", kind="stable")
     # The trainer evaluates at the first episode end past each multiple of eval_every_frames, so runs whose
     # episodes end early disagree on exact frames; snapping to the grid lines them up. The latest eval wins a tie.
@@ -112,9 +117,18 @@ def load_run(path: Path, group_by: Sequence[str] = ("aux",)) -> Run:
     eval_every = int(OmegaConf.select(cfg, "eval_every_frames", default=None) or 1)  # absent: exact frames
     episode_frames = OmegaConf.select(cfg, "task.episode_frames", default=None)
     settings = _settings(cfg)
-    # A dotted key the run's config lacks (aux.horizon of an aux=none run) stays out of its label.
-    method = "+".join(f"{g}={settings[g]}" if "." in g else str(get(f"{g}.name"))
-                      for g in group_by if "." not in g or g in settings)
+    labels = []
+    for g in group_by:
+        if "." not in g:
+            labels.append(str(get(f"{g}.name")))
+        elif g in settings:
+            labels.append(f"{g}={settings[g]}")
+        elif (group := g.split(".", 1)[0]) not in group_by:
+            # A dotted key the run lacks (aux.horizon of an aux=none run): its group's name labels it instead, so
+            # runs of other losses stay methods of their own (with the group listed too, the name is there).
+            name = OmegaConf.select(cfg, f"{group}.name", default=None)
+            labels.append(f"{group}={name}" if name is not None else f"{g}=-")
+    method = "+".join(dict.fromkeys(labels))
     # A meta-RL run scores the last rollout of its test tasks: another problem than its task's plain runs solve.
     task = str(get("task.name")) + (META_SUFFIX if OmegaConf.select(cfg, "meta.rollouts", default=0) else "")
     return Run(path=path, task=task, method=method,
@@ -224,7 +238,7 @@ def task_bounds(runs: Sequence[Run], metric: str, normalize: str,
             lo, hi = overrides[task]
         elif metric == "success":
             lo, hi = 0.0, 1.0
-        elif task.split("/", 1)[0] == "dmc":
+        elif task.split("/", 1)[0] == "dmc" and task.removesuffix(META_SUFFIX) not in OWN_DMC_REWARDS:
             # dm_control pays at most 1 per simulator step: the maximum return is the episode's length in frames.
             lengths = {r.episode_frames or DMC_EPISODE_FRAMES for r in runs if r.included and r.task == task}
             if len(lengths) > 1:
