@@ -78,13 +78,16 @@ def load_checkpoint(path: Path) -> dict:
 
 
 def rng_state() -> dict:
-    """Python, numpy and torch RNG states as tensors and lists (no pickled objects)."""
+    """Python, numpy and torch (CPU, and CUDA once used) RNG states as tensors and lists (no pickled objects)."""
     py_version, py_state, py_gauss = random.getstate()
     _, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
+    # A GPU run draws its action noise and augmentation shifts from the CUDA generators. Only once CUDA is in use:
+    # reading them would otherwise create a context on every GPU of the machine.
+    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else []
     return {"python": [py_version, list(py_state), py_gauss],
             "numpy": {"keys": torch.from_numpy(np_keys.astype(np.int64)), "pos": int(np_pos),
                       "has_gauss": int(np_has_gauss), "gauss": float(np_gauss)},
-            "torch": torch.get_rng_state()}
+            "torch": torch.get_rng_state(), "cuda": cuda}
 
 
 def set_rng_state(state: dict) -> None:
@@ -94,6 +97,9 @@ def set_rng_state(state: dict) -> None:
     np.random.set_state(("MT19937", np_state["keys"].numpy().astype(np.uint32), np_state["pos"],
                          np_state["has_gauss"], np_state["gauss"]))
     torch.set_rng_state(state["torch"])
+    cuda = state.get("cuda", [])  # none in checkpoints of CPU runs and of versions before it was saved
+    if cuda and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(cuda)
 
 
 PAYLOAD_KEYS = ("agent", "step", "episode", "frame", "elapsed", "rng", "config", "obs_shape", "action_dim", "task")

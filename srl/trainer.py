@@ -212,6 +212,8 @@ class Trainer:
         self.elapsed = payload["elapsed"]
         set_rng_state(payload["rng"])
         self.meta_episode = int(payload.get("meta_episode", 0))
+        # A checkpoint from before it was saved resumes as it did: no evaluation pending (past step 0).
+        self.last_eval_step = int(payload.get("last_eval_step", self.step if self.step else -1))
         if self.replay.save_dir is not None:
             # Episodes stored after the checkpoint go, as its log rows do: the frames they hold are collected again,
             # and learning from both would give the run more experience than its frame count says.
@@ -239,7 +241,8 @@ class Trainer:
                    "frame": self.frame, "elapsed": self._total_time(),
                    "rng": rng_state(), "config": self.config_yaml, "task": self.cfg.task.name,
                    "obs_shape": list(self.obs_shape), "action_dim": self.action_dim, "env_faults": self.env_faults,
-                   "meta_episode": self.meta_episode, "replay_next_index": self.replay.next_index}
+                   "meta_episode": self.meta_episode, "replay_next_index": self.replay.next_index,
+                   "last_eval_step": self.last_eval_step}
         latest = self.run_dir / CHECKPOINT
         tmp = self.run_dir / f".{CHECKPOINT}.new"
         save_checkpoint(tmp, payload)
@@ -292,10 +295,11 @@ class Trainer:
         if total_frames <= cfg.agent.num_seed_frames:
             tqdm.write(f"warning: num_train_frames={total_frames} is within agent.num_seed_frames="
                        f"{cfg.agent.num_seed_frames}, so no update will run; lower agent.num_seed_frames to train.")
-        if self.step == 0 and cfg.num_eval_episodes > 0:
+        if self.step == 0 and self.last_eval_step < 0 and cfg.num_eval_episodes > 0:
             self.evaluate()
-        # Evaluations and checkpoints happen at episode ends, so a resumed run starts a fresh episode.
-        next_eval = (self.step // eval_every + 1) * eval_every
+        # Evaluations and checkpoints happen at episode ends, so a resumed run starts a fresh episode. The next eval
+        # point is the first after the last evaluation: a stop mid-episode past a point leaves that one still due.
+        next_eval = (max(self.last_eval_step, 0) // eval_every + 1) * eval_every
         next_ckpt = (self.step // ckpt_every + 1) * ckpt_every
         pending: dict[str, list[float]] = defaultdict(list)  # update metrics since the last episode's end
         # disable=None: the bar only on a terminal; a redirected stderr (Slurm logs) would fill with its redraws.

@@ -108,3 +108,16 @@ def test_a_cuda_run_evaluates_on_the_cpu(tmp_path):
     assert evaluate.returncode == 0, evaluate.stderr[-3000:]
     summary = json.loads(evaluate.stdout[evaluate.stdout.index("{"):])
     assert summary["episodes"] == 2 and np.isfinite(summary["episode_reward"])
+
+
+def test_checkpoint_rng_state_resumes_the_cuda_generators(tmp_path):
+    from srl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+
+    torch.randn(1, device="cuda")  # CUDA in use, as in a GPU run
+    save_checkpoint(tmp_path / "c.pt", {"rng": rng_state()})
+    drawn = torch.randn(8, device="cuda")
+    torch.cuda.manual_seed_all(123)  # a resumed process starts from its seed
+    state = load_checkpoint(tmp_path / "c.pt")["rng"]
+    assert len(state["cuda"]) == torch.cuda.device_count()
+    set_rng_state(state)
+    torch.testing.assert_close(torch.randn(8, device="cuda"), drawn)

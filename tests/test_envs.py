@@ -22,7 +22,8 @@ def grid(size=5, **kwargs):
 def test_dmc_names_match_dm_control():
     from dm_control import suite
 
-    want = {f"dmc/{d}_{t}".replace("dmc/ball_in_cup_", "dmc/cup_") for d, t in suite.ALL_TASKS}
+    # lqr's action bounds are ±1e10: a [-1, 1] action rescaled to them is not a control (cfgs/suites/dmc.yaml).
+    want = {f"dmc/{d}_{t}".replace("dmc/ball_in_cup_", "dmc/cup_") for d, t in suite.ALL_TASKS if d != "lqr"}
     assert set(task_names("dmc")) == want
 
 
@@ -239,7 +240,11 @@ def test_frame_stack_newest_last_and_first_repeated():
     assert np.array_equal(obs[:3], obs[6:]) and np.array_equal(obs[3:6], obs[6:])
     nxt = env.step(np.array([1.0, 0.0], np.float32))[0]
     assert np.array_equal(nxt[3:6], obs[6:]) and not np.array_equal(nxt[6:], obs[6:])
-    assert np.array_equal(nxt[6:], env.unwrapped.render().transpose(2, 0, 1))
+    shown = env.unwrapped.render()
+    assert np.array_equal(nxt[6:], shown.transpose(2, 0, 1))
+    moved = env.step(np.array([1.0, 0.0], np.float32))[0]
+    assert not np.array_equal(moved[6:], nxt[6:])
+    assert np.array_equal(nxt[6:], shown.transpose(2, 0, 1))  # a frame kept (a video's) is not redrawn in place
 
 
 def test_gridworld_bad_goal():

@@ -125,6 +125,7 @@ def test_metaworld_episode_orientation_and_sparse_reward():
     # why a 180° rotation (not a vertical mirror): the camera's image-up axis points down in the world
     base = env.unwrapped._env.unwrapped
     assert base.data.cam("corner2").xmat.reshape(3, 3)[2, 1] < -0.5
+    np.testing.assert_allclose(base.data.cam("corner2").xpos, (0.75, 0.075, 0.7))  # DrM's pose, not (1.3, -0.2, 1.1)
     assert all(r > 0 for r in rewards)  # v3 dense reward is shaped and positive
     again = make_env(task("metaworld/pick-place", episode_frames=12), RenderConfig(), seed=0)
     other = run_episode(again, 1, actions)[0]

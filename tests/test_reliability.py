@@ -456,6 +456,26 @@ def test_a_signal_saves_the_current_step_then_reaches_the_earlier_handler(tmp_pa
     assert resumed.frame == 400
 
 
+def test_a_stop_mid_episode_past_an_eval_point_leaves_that_evaluation_due(tmp_path, monkeypatch):
+    """Evaluations wait for an episode's end: one that a signal pre-empts is made after the resume, not skipped."""
+    cfg, text = config(tmp_path / "r", "checkpoint_every_frames=100000", "num_train_frames=300")
+    trainer = Trainer(cfg, tmp_path / "r", text)
+    store = trainer._store_transition
+    monkeypatch.setattr(trainer, "_store_transition", lambda *a: (
+        os.kill(os.getpid(), signal.SIGUSR1) if trainer.step > 100 and trainer.last_eval_step < 100 else None,
+        store(*a))[1])
+    previous = signal.signal(signal.SIGUSR1, lambda signum, frame: None)
+    try:
+        with pytest.raises(Stopped):
+            trainer.train()
+    finally:
+        signal.signal(signal.SIGUSR1, previous)
+    assert trainer.step > 100 and max(frames(tmp_path / "r" / "eval.csv")) < 100  # stopped with point 100 due
+    Trainer(cfg, tmp_path / "r", text).train()
+    evals = frames(tmp_path / "r" / "eval.csv")
+    assert sorted({f // 100 for f in evals}) == [0, 1, 2, 3] and len(evals) == 4, evals  # each point once
+
+
 def test_csv_header_widens_for_metrics_that_appear_later(tmp_path):
     log = CSVLog(tmp_path / "update.csv")
     log.write({"frame": 2, "skipped_updates": 1.0})  # the first update was not finite: no loss yet

@@ -247,6 +247,7 @@ def test_metaworld_ml1_variations_and_ml10_switch():
     assert pixel._env is old  # not before the next reset
     env.reset(seed=0)
     assert closed and pixel._env is not old and type(pixel._env).__name__ == "SawyerPushEnvV3"
+    np.testing.assert_allclose(pixel._env.data.cam("corner2").xpos, mw.CORNER2_POS)  # the rebuilt env's camera too
     del old
     gc.collect()  # the old env's render context, once collected, must not free the new env's framebuffers
     frame, _ = env.reset(seed=0)

@@ -17,7 +17,8 @@ difficulty:
 # other spellings of a task name
 aliases:
   ball_in_cup_catch: cup_catch
-# every dm_control suite task; DrQ-v2 difficulty where the paper gives one (medium otherwise)
+# every dm_control suite task but lqr's two, whose ±1e10 action bounds a [-1, 1] policy cannot be rescaled to (a
+# step of 0.3 gives 3e9); DrQ-v2 difficulty where the paper gives one (medium otherwise)
 tasks:
   acrobot_swingup: {difficulty: medium}
   acrobot_swingup_sparse: {difficulty: medium}
@@ -48,8 +49,6 @@ tasks:
   humanoid_CMU_stand: {}
   humanoid_CMU_walk: {}
   humanoid_CMU_run: {}
-  lqr_lqr_2_1: {}
-  lqr_lqr_6_2: {}
   manipulator_bring_ball: {}
   manipulator_bring_peg: {}
   manipulator_insert_ball: {}

@@ -84,7 +84,8 @@ class PixelEnv(gym.Env):
                          f"{', '.join(STATE_SUITES)}. Use belief.input=latent (the default).")
 
     def render(self) -> np.ndarray:
-        return self._render()
+        """The current frame, uint8 (H, W, 3): a copy (_render may reuse one buffer, which the next step overwrites)."""
+        return self._render().copy()
 
     def close(self) -> None:
         if not self._closed:

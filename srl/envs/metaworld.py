@@ -16,6 +16,18 @@ from srl.envs.mujoco_gym import close_env, open_viewer, render_frame
 from srl.envs.rendering import camera_id
 
 
+# corner2 moved closer to the table, as DrM (which the SRL paper follows) and MWM/TD-MPC set it: the stock pose
+# (1.3, -0.2, 1.1) shows the whole table, with the arm and objects a third as large in an 84x84 frame.
+CORNER2_POS = (0.75, 0.075, 0.7)
+
+
+def place_camera(model: mujoco.MjModel, camera: str) -> None:
+    """Put corner2 where pixel-RL work puts it (CORNER2_POS); other cameras keep their pose. Before a reset: the
+    renderer reads the pose that reset's forward pass computes from it."""
+    if camera == "corner2":
+        model.cam_pos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)] = CORNER2_POS
+
+
 def upright(frame: np.ndarray) -> np.ndarray:
     """Meta-World's corner cameras are rolled 180° (image-up is world -z): rotate, don't mirror."""
     return frame[::-1, ::-1]
@@ -31,6 +43,7 @@ class MetaWorldEnv(PixelEnv):
                              render_mode="rgb_array", width=task.image_size, height=task.image_size,
                              max_episode_steps=task.episode_frames, disable_env_checker=True)
         camera_id(self._env.unwrapped.model, camera, task.name, ids=False)  # Gymnasium takes names
+        place_camera(self._env.unwrapped.model, camera)
         # SawyerXYZEnv raises once curr_path_length passes max_path_length (500): allow longer episodes.
         self._env.unwrapped.max_path_length = max(task.episode_frames, self._env.unwrapped.max_path_length)
         self._sparse = task.reward_mode == "sparse"
@@ -119,6 +132,7 @@ class MetaWorldTaskEnv(MetaWorldEnv):
         env.max_path_length = max(self._episode_frames, env.max_path_length)
         env.seed(self._env_seed)
         camera_id(env.model, self._camera, self._task_name, ids=False)
+        place_camera(env.model, self._camera)
         # ML1/ML10 hide the goal from the state: hide its marker sites from the pixels too (objects still show).
         for i in range(env.model.nsite):
             if "goal" in (mujoco.mj_id2name(env.model, mujoco.mjtObj.mjOBJ_SITE, i) or ""):
