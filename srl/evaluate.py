@@ -81,25 +81,25 @@ def run_meta_episodes(env: gym.Env, agent: DrQV2Agent, tasks: list[Task], rollou
     `sample`), the belief reset per meta-episode; per-rollout summary; video of the first task's first meta-episode."""
     returns = np.zeros((len(tasks), repeats, rollouts))
     successes = np.zeros((len(tasks), repeats, rollouts), bool)
-    lengths, has_success = [], False
+    lengths = np.zeros((len(tasks), repeats, rollouts))
+    has_success = False
     frames = [] if video_path is not None else None
     for (i, task), j in itertools.product(enumerate(tasks), range(repeats)):
         env.unwrapped.set_task(task.params)
         belief = RunningBelief(agent)
         for k in range(rollouts):
-            returns[i, j, k], length, success = play_episode(env, agent, step, sample, belief,
-                                                             frames if i == j == 0 else None)
-            lengths.append(length)
+            returns[i, j, k], lengths[i, j, k], success = play_episode(env, agent, step, sample, belief,
+                                                                       frames if i == j == 0 else None)
             if success is not None:
                 has_success = True
                 successes[i, j, k] = success
     if frames:
         write_video(video_path, frames)
-    # Per rollout index k (lists of length N): the mean "return" over tasks and repeats; "length" the mean rollout
-    # length; "tasks" the count. Where the task defines success (not cheetah_vel, whose reward is a dense −|v − v*|):
+    # Per rollout index k (lists of length N): the mean "return" and "length" (agent steps) over tasks and repeats;
+    # "tasks" the count. Where the task defines success (not cheetah_vel, whose reward is a dense −|v − v*|):
     # "success" per k as "return", and "never_solved", the tasks no rollout of any repeat succeeded on. "per_task":
     # the same per task (id, params: e.g. ML10's env_name), the mean over its repeats.
-    summary = {"tasks": len(tasks), "return": returns.mean((0, 1)).tolist(), "length": float(np.mean(lengths))}
+    summary = {"tasks": len(tasks), "return": returns.mean((0, 1)).tolist(), "length": lengths.mean((0, 1)).tolist()}
     if has_success:
         summary["success"] = successes.mean((0, 1)).tolist()
         summary["never_solved"] = int((~successes.any((1, 2))).sum())
@@ -125,7 +125,7 @@ def run_meta_splits(env: gym.Env, agent: DrQV2Agent, family: TaskFamily, rollout
                for split in ("train", "test")}
     # The last rollout on the test tasks is the headline (LDM, SDVT): what the agent does once it has explored.
     test = summary["test"]
-    summary.update(episode_reward=test["return"][-1], episode_length=test["length"])
+    summary.update(episode_reward=test["return"][-1], episode_length=test["length"][-1])
     if "success" in test:
         summary["success_rate"] = test["success"][-1]
     return summary

@@ -514,6 +514,23 @@ def test_meta_evaluation_repeats_meta_episodes_and_forwards_the_policy_mode():
     assert dense["return"] == pytest.approx(summary["return"]) and not {"success", "never_solved"} & set(dense)
 
 
+def test_meta_evaluation_reports_each_rollouts_length():
+    from types import SimpleNamespace
+
+    from srl.envs.gridworld import GridWorld
+    from srl.evaluate import run_meta_episodes
+
+    class LateMover(RightMover):
+        """Stays through the first rollout (4 steps), then moves right: onto the goal at (0, 1), which ends it."""
+
+        def act(self, obs, step, eval_mode, context=None, sample=False):
+            return super().act(obs, step, eval_mode) * (len(self.flags) > 4)
+
+    env = GridWorld(3, episode_steps=4, image_size=16, step_penalty=0.1, terminate_on_goal=True)
+    summary = run_meta_episodes(env, LateMover(), [SimpleNamespace(id=0, params={"goal": (0, 1)})], rollouts=2, step=0)
+    assert summary["length"] == [4.0, 1.0] and summary["success"] == [0.0, 1.0]
+
+
 # Every registered head trains; these add the imaginers and the heads' other modes.
 HEAD_RUNS = {name: [f"belief={name}"] for name, (_, head) in BELIEF_HEADS.items() if head is not None} | {
              "rl2": ["belief=gru", "belief.decoder=false"],
@@ -547,6 +564,7 @@ def test_each_head_trains_and_evaluates_per_rollout(tmp_path, head_run, name):
     assert len(summary["test"]["return"]) == len(summary["test"]["success"]) == 2
     assert 0 <= summary["test"]["never_solved"] <= 7
     assert summary["episode_reward"] == summary["test"]["return"][-1]
+    assert summary["episode_length"] == summary["test"]["length"][-1]  # the headline's rollouts, not all of them
     if name == "gru":  # viz=true has no belief to act with: refused before anything is written
         (run_dir / "eval.json").unlink()
         result = run(str(ROOT / "eval.py"), f"checkpoint={run_dir / 'checkpoint.pt'}", "viz=true", cwd=tmp_path)
