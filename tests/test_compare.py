@@ -151,7 +151,8 @@ def test_runs_of_one_method_with_different_settings_or_no_common_trained_frame_a
     write_run(tmp_path, "dmc/reacher_hard", "srl", 1, [0, 100])
     write_run(tmp_path, "dmc/reacher_hard", "srl", 2, [0, 120], extra="precision: bf16\nsave_video: false\n")
     write_run(tmp_path, "dmc/reacher_hard", "dbc", 1, [0, 90])
-    write_run(tmp_path, "dmc/reacher_hard", "dbc", 2, [0, 80], extra="save_video: false\n")  # bookkeeping only
+    write_run(tmp_path, "dmc/reacher_hard", "dbc", 2, [0, 80],  # bookkeeping only (EGL and OSMesa: the same pixels)
+              extra="save_video: false\nrender:\n  backend: osmesa\n")
     md = compare([tmp_path], tmp_path / "out", reps=REPS)
     assert "| dmc/reacher_hard | srl | 2 | 1, 2 | **settings differ: precision (bf16 | fp32)** |" in md
     assert "| dmc/reacher_hard | dbc | 2 | 1, 2 |  |" in md

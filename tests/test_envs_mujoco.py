@@ -297,6 +297,9 @@ def test_a_gym_camera_is_rendered_from_and_suites_without_cameras_refuse_one():
     frames = [make_env(task("gym/HalfCheetah-v5", image_size=32, camera=camera), RenderConfig(fast=True), 0)
               .reset(seed=0)[0] for camera in ("", "track")]
     assert not np.array_equal(frames[0], frames[1])  # the model's camera, not the env's default free camera
+    with pytest.raises(ValueError, match=r"task.camera=side: the model of gym/InvertedPendulum-v5 has no camera .*"
+                                         r"leave task.camera empty"):
+        make_env(task("gym/InvertedPendulum-v5", image_size=32, camera="side"), RenderConfig(), 0)
     with pytest.raises(ValueError, match="task.camera=side: gym/Pendulum-v1 is not a MuJoCo env"):
         make_env(task("gym/Pendulum-v1", image_size=32, camera="side"), RenderConfig(), 0)
     with pytest.raises(ValueError, match="task.camera='top' is invalid: it must be empty on gridworld"):

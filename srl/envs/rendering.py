@@ -138,6 +138,9 @@ def camera_id(model: mujoco.MjModel, camera: str, task: str, ids: bool = True) -
         return names.index(camera)
     if ids and camera.isdigit() and int(camera) < model.ncam:
         return int(camera)
+    if not names:
+        raise ValueError(f"task.camera={camera}: the model of {task} has no camera (it renders from its free "
+                         f"camera); leave task.camera empty.")
     by_id = f" (by name or by id, 0 to {model.ncam - 1})" if ids else " (by name)"
     raise ValueError(f"task.camera={camera} is not a camera of {task}: use one of {', '.join(names)}{by_id}.")
 
