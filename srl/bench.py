@@ -28,7 +28,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode, conv_flop_count
 
 from srl.agent import DrQV2Agent, emulated_bf16_warning, keep_freed_memory, resolve_device
-from srl.config import AgentConfig, DynamicsConfig, TaskConfig
+from srl.config import AgentConfig, DynamicsConfig, ReplayConfig, TaskConfig
 from srl.losses import REGISTRY
 from srl.nets import Encoder, conv_relu
 
@@ -240,18 +240,27 @@ def isolated(function: str, **kwargs: Any) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _train(tmp: str, overrides: list[str]) -> list[dict]:
+def _train(tmp: str, overrides: list[str]) -> tuple[list[dict], float]:
+    """train.py's train.csv rows for `overrides` (no evaluation, video or saved replay), and its peak RSS in MiB."""
     cmd = [sys.executable, str(ROOT / "train.py"), "num_eval_episodes=0", "save_video=false", "replay.save=false",
            f"hydra.run.dir={tmp}/run", *overrides]
-    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    with open(f"{tmp}/train.log", "w+") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        # wait4: this child's own peak RSS (RUSAGE_CHILDREN is the largest of every child waited for so far).
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode != 0:
+            log.seek(0)
+            raise RuntimeError(f"{' '.join(cmd)} failed (exit {proc.returncode}):\n{log.read()[-2000:]}")
     with open(f"{tmp}/run/train.csv", newline="") as f:
-        return list(csv.DictReader(f))
+        return list(csv.DictReader(f)), usage.ru_maxrss / 1024
 
 
 def end_to_end_fps(task: str, frames: int, batch_size: int, precision: str, episode_frames: int | None = None,
                    seed_frames: int = 1000, render_fast: bool = False, device: str = "cpu") -> tuple[float, float]:
     """(training frames/s after the seed phase, peak RSS MiB of the training process): env + replay + updates
-    at one update per 2 agent steps. episode_frames shortens episodes (fps is logged once per episode)."""
+    at one update per 2 agent steps, from the first episode end at or past the seed phase to the last one
+    (episode_frames shortens episodes: train.csv has a row per episode)."""
     with tempfile.TemporaryDirectory() as tmp:
         overrides = [f"task={task}", "aux=none", f"num_train_frames={seed_frames + frames}",
                      f"agent.num_seed_frames={seed_frames}", f"agent.num_expl_steps={seed_frames // 2}",
@@ -259,10 +268,14 @@ def end_to_end_fps(task: str, frames: int, batch_size: int, precision: str, epis
                      f"render.fast={str(render_fast).lower()}", f"device={device}"]
         if episode_frames:
             overrides.append(f"task.episode_frames={episode_frames}")
-        rows = _train(tmp, overrides)
-        trained = [r for r in rows if int(r["frame"]) > seed_frames + 1]
-        fps = statistics.mean(float(r["fps"]) for r in (trained or rows))
-    return fps, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        rows, rss = _train(tmp, overrides)
+    ends = [(int(r["frame"]), float(r["total_time"])) for r in rows]
+    start = next((end for end in ends if end[0] >= seed_frames), None)
+    if start is None or ends[-1][0] == start[0]:
+        raise RuntimeError(f"end-to-end run of {task}: fewer than two episode ends after the {seed_frames} seed "
+                           f"frames ({len(ends)} episodes in {seed_frames + frames} frames); raise --e2e-frames.")
+    # Wall time between two episode ends: updates, acting, env steps, resets and storing episodes, all of it.
+    return (ends[-1][0] - start[0]) / (ends[-1][1] - start[1]), rss
 
 
 def fidelity(task: str, frames: int, seeds: list[int], aux: str, overrides: list[str], last: int) -> None:
@@ -276,7 +289,7 @@ def fidelity(task: str, frames: int, seeds: list[int], aux: str, overrides: list
         for precision in ("fp32", "bf16"):
             with tempfile.TemporaryDirectory() as tmp:
                 start = time.perf_counter()
-                rows = _train(tmp, [f"task={task}", f"aux={aux}", f"seed={seed}", f"num_train_frames={frames}",
+                rows, _ = _train(tmp, [f"task={task}", f"aux={aux}", f"seed={seed}", f"num_train_frames={frames}",
                                     f"precision={precision}", *overrides])
                 wall = time.perf_counter() - start
             value = statistics.mean(float(r["episode_reward"]) for r in rows[-last:])
@@ -329,7 +342,8 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--compile", choices=("off", "on", "both"), default="off",
-                        help="time the updates with torch.compile'd actor and critic MLPs too (both: side by side)")
+                        help="time the updates with torch.compile'd actor and critic MLPs too (both: eager, then "
+                             "compiled, each in its own interpreter)")
     parser.add_argument("--env-task", default="dmc/walker_walk")
     parser.add_argument("--env-steps", type=int, default=300,
                         help="simulator frames per loop and round (a dm_control task: 6 rounds of the reference, "
@@ -358,7 +372,7 @@ def main() -> None:
     from srl.envs.bench import env_fps, env_fps_vs_reference, paired_ratio
     from srl.envs.registry import canonical, task_names
     from srl.envs.rendering import setup_gl
-    from srl.replay import bytes_per_transition
+    from srl.replay import ReplayBuffer, bytes_per_transition
 
     keep_freed_memory()
     where = torch.cuda.get_device_name() if device == "cuda" else f"{torch.get_num_threads()} CPU threads"
@@ -390,7 +404,10 @@ def main() -> None:
               f"{r['median_s']:.3f} | {r['iqr_s']:.3f} | {ratio} | {vs_eager:.2f}x | {r['warmup_s']:.1f} | "
               f"{r['gflop']:.1f} | {r['gflops']:.0f} | {100 * r['gflops'] / peaks[r['precision']]:.0f}% | "
               f"{r['peak_rss_mib']:.0f} | {device_mib} |")
-    print(f"\nreplay bytes per transition (84x84 RGB, 500-step episodes): {bytes_per_transition():,.0f}")
+    ring = ReplayBuffer(ReplayConfig().capacity, (3, 84, 84), 6, frame_stack=3, nstep=3, discount=0.99)
+    print(f"\nreplay bytes per transition (84x84 RGB, 500-step episodes): {bytes_per_transition():,.0f} stored; "
+          f"{ring.ring_nbytes / ring.capacity:,.0f} resident in a full ring of {ring.capacity:,} (its spare slots "
+          f"for episode ends included)")
     if args.env_steps:
         backend = setup_gl("auto")  # env_fps needs a concrete backend (MUJOCO_GL has no "auto")
         if canonical(args.env_task) in task_names("dmc"):  # a dm_control task (not a meta-RL family): a reference
@@ -410,7 +427,7 @@ def main() -> None:
                                       seed_frames, args.e2e_render_fast, device)
             print(f"end-to-end training frames/s {args.env_task} batch {args.batch} {precision} "
                   f"render.fast={str(args.e2e_render_fast).lower()}: {fps:.1f} "
-                  f"(peak RSS of training runs so far {rss:.0f} MiB)")
+                  f"(peak RSS of the training process {rss:.0f} MiB)")
     print(f"peak RSS of this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 
 

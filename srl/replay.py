@@ -229,11 +229,15 @@ class ReplayBuffer:
         return self._num_transitions + len(self._episodes)
 
     @property
+    def ring_nbytes(self) -> int:
+        """Bytes of every ring slot: resident once the head has gone round (np.empty pages are touched as written)."""
+        arrays = (self._frames, *([self._states] if self.state_dim else []), *self._fields.values())
+        return sum(array.nbytes for array in arrays)
+
+    @property
     def nbytes(self) -> int:
         """Bytes of the ring slots that hold stored episodes (frames and per-transition fields)."""
-        arrays = (self._frames, *([self._states] if self.state_dim else []), *self._fields.values())
-        per_slot = sum(array.nbytes for array in arrays) // self.num_slots
-        return self._num_slots_used * per_slot
+        return self._num_slots_used * (self.ring_nbytes // self.num_slots)
 
     @property
     def next_index(self) -> int:

@@ -88,3 +88,28 @@ def test_env_bench_help_describes_it_and_runs_nothing():
     assert out.returncode == 0 and "usage: python -m srl.envs.bench" in out.stdout
     assert "No options" in " ".join(out.stdout.split())
     assert "frames/s)" not in out.stdout  # the table's header: no benchmark ran
+
+
+def test_end_to_end_fps_spans_the_episode_ends_after_the_seed_phase(monkeypatch):
+    # Episode ends at frames 500 (seed phase), 1000, 1500, 2000: 1000 trained frames in 80 - 30 s, not the mean of
+    # the episodes' own rates, and not the seed phase's.
+    rows = [{"frame": str(f), "total_time": str(t), "fps": "99"} for f, t in ((500, 5), (1000, 30), (1500, 50),
+                                                                                (2000, 80))]
+    monkeypatch.setattr(bench, "_train", lambda tmp, overrides: (rows, 123.0))
+    assert bench.end_to_end_fps("dmc/walker_walk", 1000, 8, "fp32", seed_frames=1000) == (20.0, 123.0)
+    with pytest.raises(RuntimeError, match="fewer than two episode ends after the 2000 seed frames"):
+        bench.end_to_end_fps("dmc/walker_walk", 1000, 8, "fp32", seed_frames=2000)
+
+
+def test_train_reports_its_own_childs_peak_rss(tmp_path, monkeypatch):
+    # A child that held 900 MB, then a "training run" of 600 MB: the run's peak, not the largest child's so far.
+    touch = "b = bytearray({} * 2**20); b[::4096] = b'x' * len(b[::4096])\n"
+    subprocess.run([sys.executable, "-c", touch.format(900)], check=True)
+    script = tmp_path / "train.py"
+    script.write_text("import os, sys\n"
+                      "d = [a.split('=', 1)[1] for a in sys.argv if a.startswith('hydra.run.dir=')][0]\n"
+                      "os.makedirs(d)\nopen(os.path.join(d, 'train.csv'), 'w').write('frame,total_time\\n1,1\\n')\n"
+                      + touch.format(600))
+    monkeypatch.setattr(bench, "ROOT", tmp_path)
+    rows, rss = bench._train(str(tmp_path), [])
+    assert rows == [{"frame": "1", "total_time": "1"}] and 600 < rss < 850, rss

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from srl.belief import REGISTRY as BELIEF_HEADS
 from srl.losses import REGISTRY as LOSSES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -178,7 +179,8 @@ def test_corrupt_checkpoint_is_refused_and_kept(trained_run, tmp_path):
     ("replay.capacity=8", "replay.capacity=8 is invalid"),
     ("task=dmc/walker_wakl", "Did you mean: dmc/walker_walk"),
     ("precision=fp8", "precision"),
-    ("belief=gru_schema", "belief=gru_schema is not an option of belief. Its options: gmm, gru, none, set."),
+    ("belief=gru_schema",
+     f"belief=gru_schema is not an option of belief. Its options: {', '.join(sorted(BELIEF_HEADS))}."),
     ("aux.name=dbc", "use aux=dbc"),  # it renamed srl's config and failed on srl's keys
     ("seed=-1", "seed=-1 is invalid"),
     ("task.action_repeat=30", "task.action_repeat=30 is invalid: it must be at most task.episode_frames (20)"),
@@ -246,7 +248,8 @@ def test_help_says_which_groups_are_options():
     (["num_train_frame=10"], "num_train_frame is not a key of the training config. Did you mean num_train_frames?"),
     (["seed.x=1"], "seed is a value, not a group of keys"),
     (["task.difficulty=hard"], "setting it changes no schedule. Set num_train_frames=... and task.stddev_init/"),
-    (["aux=srll"], "aux=srll is not an option of aux. Did you mean aux=srl? Its options: dbc, mico, none, simsr, srl."),
+    (["aux=srll"],
+     f"aux=srll is not an option of aux. Did you mean aux=srl? Its options: {', '.join(sorted(LOSSES))}."),
     (["agent=drm,drqv3"], "agent=drqv3 is not an option of agent. Did you mean agent=drqv2?"),
 ])
 def test_a_mistyped_key_names_the_option_and_close_matches(tmp_path, args, message):

@@ -31,8 +31,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="eval column to score: episode_reward or success_rate (default: return, or success "
                              "with --normalize success)")
     parser.add_argument("--normalize", choices=("raw", "minmax", "success"), default="minmax",
-                        help="raw values; minmax per task (DMC [0, episode frames] but dmc/cheetah_vel, success [0, 1], "
-                             "else min/max over the task's runs); success = success rate as is (default: "
+                        help="raw values; minmax per task (DMC [0, episode frames] but dmc/cheetah_vel, success "
+                             "[0, 1], else min/max over the task's runs); success = success rate as is (default: "
                              "minmax)")
     parser.add_argument("--bounds", type=_bounds, action="append", default=[], metavar="TASK=LO:HI",
                         help="min-max bounds for a task (with --normalize minmax), repeatable, e.g. "
