@@ -248,10 +248,9 @@ def _train(tmp: str, overrides: list[str]) -> tuple[list[dict], float]:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
         # wait4: this child's own peak RSS (RUSAGE_CHILDREN is the largest of every child waited for so far).
         _, status, usage = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        if proc.returncode != 0:
+        if (code := os.waitstatus_to_exitcode(status)) != 0:
             log.seek(0)
-            raise RuntimeError(f"{' '.join(cmd)} failed (exit {proc.returncode}):\n{log.read()[-2000:]}")
+            raise RuntimeError(f"{' '.join(cmd)} failed (exit {code}):\n{log.read()[-2000:]}")
     with open(f"{tmp}/run/train.csv", newline="") as f:
         return list(csv.DictReader(f)), usage.ru_maxrss / 1024
 
@@ -290,7 +289,7 @@ def fidelity(task: str, frames: int, seeds: list[int], aux: str, overrides: list
             with tempfile.TemporaryDirectory() as tmp:
                 start = time.perf_counter()
                 rows, _ = _train(tmp, [f"task={task}", f"aux={aux}", f"seed={seed}", f"num_train_frames={frames}",
-                                    f"precision={precision}", *overrides])
+                                       f"precision={precision}", *overrides])
                 wall = time.perf_counter() - start
             value = statistics.mean(float(r["episode_reward"]) for r in rows[-last:])
             means.setdefault(precision, []).append(value)
