@@ -16,7 +16,7 @@ device: auto
 precision: fp32
 eval_policy: mean  # mean | sample: evaluations draw from the policy at the step's σ
 compile: false  # torch.compile the actor and critic MLPs; not faster on CPU (README, Precision and speed)
-num_train_frames: null  # null = the task's schedule (easy 1.1M, medium 3.1M, hard 30.1M frames)
+num_train_frames: null  # null = the task's schedule (DMC: easy 1.1M, medium 3.1M, hard 30.1M frames)
 eval_every_frames: 10000
 num_eval_episodes: 10
 checkpoint_every_frames: 10000

@@ -24,7 +24,9 @@ class TaskConfig:
     """One task of a suite, named `suite/task`, with the suite's settings (SPEC §5)."""
 
     name: str = MISSING
-    difficulty: str = "medium"  # easy | medium | hard: the DrQ-v2 group whose schedule the preset gave below
+    # easy | medium | hard: the DrQ-v2 group whose schedule the preset holds (DMC, gym); empty where the suite sets
+    # its own schedule (Meta-World, Adroit, gridworld)
+    difficulty: str = ""
     action_repeat: int = 2
     frame_stack: int = 3
     image_size: int = 84
@@ -39,8 +41,8 @@ class TaskConfig:
 
     def __post_init__(self) -> None:
         check_value("/" in self.name, "task.name", self.name, "of the form suite/task, e.g. dmc/walker_run")
-        check_value(self.difficulty in ("easy", "medium", "hard"), "task.difficulty", self.difficulty,
-               "one of easy, medium, hard")
+        check_value(self.difficulty in ("", "easy", "medium", "hard"), "task.difficulty", self.difficulty,
+                    "one of easy, medium, hard, or empty")
         for key in ("action_repeat", "frame_stack", "episode_frames", "num_train_frames", "stddev_duration"):
             check_value(getattr(self, key) > 0, f"task.{key}", getattr(self, key), "a positive integer")
         check_value(self.action_repeat <= self.episode_frames, "task.action_repeat", self.action_repeat,

@@ -75,7 +75,7 @@ def expectile_loss(pred: Tensor, target: Tensor, expectile: float) -> Tensor:
 
 
 class ValueNetwork(nn.Module):
-    """V(s) on sg(encoder features): its own trunk (the critic's shape) and a 1024-1024 MLP head."""
+    """V(s) on sg(encoder features): its own trunk (the critic's shape) and a hidden_dim-wide two-layer MLP head."""
 
     def __init__(self, repr_dim: int, feature_dim: int, hidden_dim: int, context_dim: int = 0) -> None:
         super().__init__()

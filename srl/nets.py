@@ -75,7 +75,8 @@ def conv_relu(x: Tensor, weight: Tensor, bias: Tensor, stride: int) -> Tensor:
 
 
 class Encoder(nn.Module):
-    """uint8 (B, C, 84, 84) → features (B, 32·35·35); x/255 − 0.5 is folded into the first convolution."""
+    """uint8 (B, C, S, S) → features (B, repr_dim), 32·35·35 at S = 84; x/255 − 0.5 is folded into the first
+    convolution."""
 
     def __init__(self, in_channels: int, image_size: int = 84) -> None:
         super().__init__()

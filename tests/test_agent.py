@@ -95,12 +95,37 @@ def test_aux_loss_gets_its_context_and_weight_and_the_model_its_inputs(monkeypat
     torch.testing.assert_close(ctx.reward, batch["seq_reward"])  # the one-step r_t, not the n-step sum
     assert ctx.gamma == 0.9 and torch.equal(ctx.action, batch["action"])
     torch.testing.assert_close(ctx.z_bar, z_t)
+    assert ctx.z.requires_grad and not ctx.z_bar.requires_grad  # sg(z) is what the losses' targets read
     assert seen["loss"] == pytest.approx(metrics["critic_loss"] + 0.37 * metrics["aux_loss"], rel=1e-5)
     z_in, a_in, z_out = seen["dyn"]
     n = 2  # dynamics.batch_fraction 0.25 of 8
     torch.testing.assert_close(z_in, z_t[:n])
     torch.testing.assert_close(a_in, batch["action"][:n])
     torch.testing.assert_close(z_out, z_next[:n])  # obs_{t+1} (not the n-step next_obs), same encoder as z_t
+
+
+def test_the_encoder_takes_one_adam_step_on_the_critic_loss_of_the_shifted_obs(monkeypatch):
+    # A fixed shift for obs and next_obs alike, so that the reference sees the update's inputs.
+    def shift(x):
+        return shift_crop(x, torch.tensor([[8, 0]]).expand(x.shape[0], 2), 4)
+
+    monkeypatch.setattr(agent_module, "random_shift", shift)
+    agent = tiny_agent()  # σ = 0: the policy's draws are its mean
+    batch = tiny_batch()
+    enc, actor, critic, target = (copy.deepcopy(m) for m in (agent.encoder, agent.actor, agent.critic,
+                                                             agent.critic_target))
+    h = enc(shift(batch["obs"]))
+    with torch.no_grad():  # the target is a constant: no gradient through s_{t+n}
+        h_next = enc(shift(batch["next_obs"]))
+        y = batch["reward"] + batch["discount"] * q_min(target, h_next, mean_action(actor, h_next))
+    za = torch.cat([critic.trunk(h), batch["action"]], 1)
+    loss = ((critic.q1(za) - y) ** 2).mean() + ((critic.q2(za) - y) ** 2).mean()
+    grads = torch.autograd.grad(loss, list(enc.parameters()))
+
+    agent.update(batch, step=0)
+    lr, eps = agent.cfg.lr, 1e-8  # Adam's first step: lr · ĝ / (√v̂ + ε) with ĝ = g and v̂ = g²
+    for g, old, new in zip(grads, enc.parameters(), agent.encoder.parameters()):
+        torch.testing.assert_close(new - old, -lr * g / (g.abs() + eps), atol=1e-7, rtol=1e-3)
 
 
 def test_actor_does_not_train_encoder(monkeypatch):
@@ -169,13 +194,30 @@ def test_sampled_evaluation_draws_from_the_policy_at_the_steps_sigma():
     np.testing.assert_allclose(draws.mean(0)[inner], mean[inner], atol=0.05)
 
 
-def test_state_dict_round_trip():
-    a, b = tiny_agent(), tiny_agent()
-    a.update(tiny_batch(), step=0)
+@pytest.mark.parametrize("aux", ["none", "srl"])
+def test_state_dict_round_trip(aux):
+    a = tiny_agent(aux)
+    torch.manual_seed(1)  # b starts from other weights, so that a network left out of the state shows
+    b = DrQV2Agent((9, 16, 16), 2, a.cfg, REGISTRY[aux][0](), a.task, DynamicsConfig(), torch.device("cpu"))
+    batch = tiny_batch()
+    if aux == "srl":
+        g = torch.Generator().manual_seed(2)
+        batch.update(seq_action=torch.rand(8, 2, 2, generator=g) * 2 - 1, seq_reward=torch.rand(8, 2, generator=g),
+                     seq_mask=torch.ones(8, 2),
+                     seq_next_obs=torch.randint(0, 256, (8, 1, 9, 16, 16), generator=g, dtype=torch.uint8))
+    a.update(batch, step=0)
     b.load_state_dict(a.state_dict())
-    for k, v in a.critic.state_dict().items():
-        assert torch.equal(v, b.critic.state_dict()[k])
-    assert b.critic_opt.state_dict()["state"].keys() == a.critic_opt.state_dict()["state"].keys()
+    # Every network and optimizer the agent holds, found by attribute (not through the lists state_dict reads).
+    nets = {k: v for k, v in vars(a).items() if isinstance(v, torch.nn.Module) and k != "online"}
+    opts = {k: v for k, v in vars(a).items() if isinstance(v, torch.optim.Optimizer)}
+    assert {"encoder", "actor", "critic", "critic_target"} <= nets.keys() and len(opts) >= 3
+    for name, net in nets.items():
+        other = getattr(b, name).state_dict()
+        assert all(torch.equal(v, other[k]) for k, v in net.state_dict().items()), name
+    for name, opt in opts.items():
+        state, other = opt.state_dict()["state"], getattr(b, name).state_dict()["state"]
+        assert state.keys() == other.keys() and state, name
+        assert all(torch.equal(v, other[i][k]) for i in state for k, v in state[i].items()), name
 
 
 def fixed_normal(magnitude: float):

@@ -1,14 +1,16 @@
 import errno
 import io
 import random
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from srl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from srl.checkpoint import CheckpointError, check_compatible, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 
 
 def test_round_trip_plain_data(tmp_path):
@@ -21,12 +23,14 @@ def test_round_trip_plain_data(tmp_path):
 
 def test_rng_states_restore_all_generators(tmp_path):
     random.seed(3), np.random.seed(3), torch.manual_seed(3)
+    random.gauss(), np.random.randn()  # each leaves a cached second normal draw, which is state too
     path = tmp_path / "rng.pt"
     save_checkpoint(path, {"rng": rng_state()})
-    expected = (random.random(), np.random.rand(), torch.rand(1).item())
+    expected = (random.random(), random.gauss(), np.random.rand(), np.random.randn(), torch.rand(1).item())
     random.seed(0), np.random.seed(0), torch.manual_seed(0)
+    random.gauss(), np.random.randn()
     set_rng_state(load_checkpoint(path)["rng"])
-    assert (random.random(), np.random.rand(), torch.rand(1).item()) == expected
+    assert (random.random(), random.gauss(), np.random.rand(), np.random.randn(), torch.rand(1).item()) == expected
 
 
 def test_truncated_checkpoint_is_refused(tmp_path):
@@ -135,3 +139,12 @@ def test_a_failed_video_or_plot_leaves_the_old_file_and_no_temporary(tmp_path):
     with pytest.raises(OSError):
         atomic_write(plot, half_then_fail)
     assert plot.read_bytes() == old and old.startswith(b"\x89PNG") and not list(tmp_path.glob(".*"))
+
+
+@pytest.mark.parametrize("obs_shape,action_dim,names", [((9, 84, 84), 2, "and 6-d actions"),
+                                                        ((3, 84, 84), 6, "observations (9, 84, 84) and")])
+def test_a_checkpoint_of_another_observation_or_action_shape_is_refused(obs_shape, action_dim, names):
+    payload = {"obs_shape": [9, 84, 84], "action_dim": 6, "task": "dmc/walker_walk"}
+    check_compatible(payload, (9, 84, 84), 6, Path("c.pt"))
+    with pytest.raises(CheckpointError, match=re.escape(names) + r".*Evaluate it on the task it was trained on \(task=dmc/walker"):
+        check_compatible(payload, obs_shape, action_dim, Path("c.pt"))

@@ -11,7 +11,9 @@ from pathlib import Path
 
 import pytest
 
+from srl.belief import IMAGINERS
 from srl.belief import REGISTRY as BELIEF_HEADS
+from srl.config import AGENT_SCHEMAS
 from srl.losses import REGISTRY as LOSSES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -237,6 +239,23 @@ def test_help_says_which_groups_are_options():
     assert {"ml10", "ml1-reach", "reach"} <= set(tasks["task/metaworld"])
     evaluate = run("eval.py", "--help").stdout
     assert "checkpoint: ???" in evaluate and "aux:" not in evaluate and "takes no config groups" in evaluate
+
+
+@pytest.mark.parametrize("group,registry", [("agent", {k: (v, None) for k, v in AGENT_SCHEMAS.items()}),
+                                            ("aux", LOSSES), ("belief", BELIEF_HEADS), ("imagine", IMAGINERS)])
+def test_each_option_yaml_holds_its_schemas_defaults(group, registry):
+    """A yaml value that differs from its dataclass default makes the CLI and the Python API build different
+    things (the CLI reads the yaml, make_aux/make_belief(name=...) the dataclass)."""
+    import dataclasses
+
+    from omegaconf import OmegaConf
+
+    for name, (schema, _) in registry.items():
+        option = OmegaConf.to_container(OmegaConf.load(ROOT / "cfgs" / group / f"{name}.yaml"))
+        option.pop("defaults")
+        defaults = {k: v for k, v in dataclasses.asdict(schema()).items() if k != "name"}
+        assert option.pop("name", name) == name
+        assert {k: defaults.get(k, "not a key") for k in option} == option, f"{group}={name}"
 
 
 @pytest.mark.parametrize("args,message", [

@@ -103,6 +103,15 @@ def test_dormant_ratio_of_the_actor_uses_every_linear():
         agent.actor.policy[4].bias += 1.0
     # The trunk's Linear feeds a LayerNorm, not a ReLU: its units are its outputs, none near zero here.
     assert dormant_ratio(agent.actor, h, 1.0, threshold=0.025) == pytest.approx(4 / (4 + 8 + 8 + 2))
+    agent.after_update(h.detach(), tiny_batch()["action"], step=0, metrics=None)  # the agent's β is the actor's
+    assert agent.dormant == pytest.approx(4 / (4 + 8 + 8 + 2))
+
+
+def test_a_fresh_agent_counts_as_fully_dormant():
+    agent = tiny_agent()  # β = 1 until measured (DrM): the largest σ, and almost no V in the target
+    assert agent.stddev(0) == pytest.approx(1 / (1 + math.exp(-10 * (1.0 - 0.2))))
+    assert agent.target_mix() == pytest.approx(0.6 / (1 + math.exp(50 * (1.0 - 0.2))))
+    assert agent.perturb_factor() == pytest.approx(0.2)
 
 
 def test_fresh_init_and_perturbation_interpolate():

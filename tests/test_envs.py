@@ -124,6 +124,20 @@ def test_presets():
         assert {n: task_preset(f"dmc/{n}")["difficulty"] for n in names} == dict.fromkeys(names, difficulty)
 
 
+def test_a_named_difficulty_is_the_schedule_the_preset_holds():
+    # DrQ-v2's groups (SPEC §1); a suite with a schedule of its own names none (config.yaml would record a wrong one).
+    schedules = {"easy": (1_100_000, 100_000), "medium": (3_100_000, 500_000), "hard": (30_100_000, 2_000_000)}
+    names = task_names(meta=True)
+    assert {n.split("/")[0] for n in names} == {"dmc", "gym", "metaworld", "adroit", "gridworld"}
+    for name in names:
+        task = TaskConfig(**task_preset(name))
+        schedule = (task.num_train_frames, task.stddev_duration)
+        if task.suite in ("dmc", "gym"):
+            assert schedule == schedules[task.difficulty], name
+        else:
+            assert task.difficulty == "" and schedule not in schedules.values(), name
+
+
 def test_unknown_name_lists_close_matches():
     with pytest.raises(UnknownTaskError, match=r"dmc/walker_walk.*python -m srl.envs list"):
         task_preset("dmc/walker_wlak")

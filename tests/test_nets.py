@@ -98,3 +98,29 @@ def test_clipped_noise_reaches_the_clip_not_clip_times_sigma():
     sample = TruncatedNormal(loc, torch.full_like(loc, 0.5)).sample(clip=0.3)
     assert sample.abs().max() == pytest.approx(0.3)  # P(|N(0, 0.5²)| > 0.3) = 0.55: most draws sit at the clip
     assert (sample.abs() > 0.2999).float().mean() == pytest.approx(0.55, abs=0.03)
+
+
+def test_orthogonal_init_with_relu_gain_for_convs_and_zero_biases():
+    from srl.nets import Actor, Critic
+
+    nets = [Encoder(9, 84), Actor(39200, 6, 50, 1024), Critic(39200, 6, 50, 1024)]
+    layers = [m for net in nets for m in net.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear))]
+    assert len(layers) == 4 + 4 + 7
+    for layer in layers:
+        w = layer.weight.detach().flatten(1).double()  # (out, in·k·k): orthonormal rows, or columns when out > in
+        gram = w @ w.T if w.shape[0] <= w.shape[1] else w.T @ w
+        gain2 = 2.0 if isinstance(layer, torch.nn.Conv2d) else 1.0  # calculate_gain("relu")² = 2
+        torch.testing.assert_close(gram, gain2 * torch.eye(len(gram), dtype=torch.float64), atol=1e-5, rtol=0)
+        assert not layer.bias.any()
+
+
+def test_trunk_is_the_linear_then_layer_norm_then_tanh():
+    from srl.nets import trunk
+
+    net = trunk(12, 5)
+    with torch.no_grad():
+        net[1].weight.uniform_(0.5, 2.0), net[1].bias.uniform_(-1.0, 1.0)  # LayerNorm's affine part takes part
+    h = torch.randn(7, 12) * 3
+    y = h @ net[0].weight.T + net[0].bias
+    y = (y - y.mean(1, keepdim=True)) / (y.var(1, unbiased=False, keepdim=True) + 1e-5).sqrt()
+    torch.testing.assert_close(net(h), torch.tanh(y * net[1].weight + net[1].bias))

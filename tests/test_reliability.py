@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import importlib.util
 import os
+import random
 import re
 import shutil
 import signal
@@ -474,6 +475,25 @@ def test_a_stop_mid_episode_past_an_eval_point_leaves_that_evaluation_due(tmp_pa
     Trainer(cfg, tmp_path / "r", text).train()
     evals = frames(tmp_path / "r" / "eval.csv")
     assert sorted({f // 100 for f in evals}) == [0, 1, 2, 3] and len(evals) == 4, evals  # each point once
+
+
+def test_one_update_every_update_every_steps_from_the_end_of_the_seed_frames(tmp_path, monkeypatch):
+    steps = []
+    real = Trainer._update
+    monkeypatch.setattr(Trainer, "_update", lambda self: steps.append(self.step) or real(self))
+    train(tmp_path / "r", "agent.num_seed_frames=40", "agent.num_expl_steps=0", "num_train_frames=120")
+    assert steps == list(range(40, 120, 2))  # the gridworld repeats no action: a frame is a step
+
+
+def test_a_resume_continues_every_generator_from_the_checkpoint(tmp_path):
+    cfg, text = config(tmp_path / "r")
+    Trainer(cfg, tmp_path / "r", text).train()
+    saved = load_checkpoint(tmp_path / "r" / "checkpoint.pt")["rng"]
+    random.seed(1), np.random.seed(1), torch.manual_seed(1)
+    Trainer(cfg, tmp_path / "r", text)  # seeds the generators with cfg.seed, then resumes
+    assert list(random.getstate()[1]) == saved["python"][1]
+    assert torch.equal(torch.from_numpy(np.random.get_state()[1].astype(np.int64)), saved["numpy"]["keys"])
+    assert torch.equal(torch.get_rng_state(), saved["torch"])
 
 
 def test_csv_header_widens_for_metrics_that_appear_later(tmp_path):

@@ -6,7 +6,6 @@ defaults:
   discount: 0.99
   camera: vil_camera
   reward_mode: dense
-  difficulty: easy
   # 1M frames, sigma decays over 100k agent steps (decision, as for Meta-World)
   num_train_frames: 1000000
   stddev_duration: 100000

@@ -5,10 +5,9 @@ defaults:
   image_size: 84
   discount: 0.95
   reward_mode: sparse
-  difficulty: easy
   num_train_frames: 100000
   stddev_duration: 10000
-# episode length 4N: twice the longest shortest path (2N - 2 moves) (decision)
+# episode length 4N: a little over twice the longest shortest path (2N - 2 moves) (decision)
 tasks:
   "3": {episode_frames: 12}
   "4": {episode_frames: 16}

@@ -9,11 +9,10 @@ defaults:
   discount: 0.97
   camera: corner2
   reward_mode: dense
-  difficulty: easy
   # DrM-style budget for Meta-World (decision): 1M frames, sigma decays over 100k agent steps
   num_train_frames: 1000000
   stddev_duration: 100000
-paper_tasks: [pick-place, coffee-push, stick-pull, box-close, coffee-pull, soccer]
+# the SRL paper's tasks: pick-place, coffee-push, stick-pull, box-close, coffee-pull, soccer
 tasks:
   assembly: {}
   basketball: {}

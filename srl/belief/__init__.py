@@ -15,14 +15,14 @@ from srl.belief.ldm import LDMConfig, LDMImaginer
 from srl.belief.learner import BeliefLearner, PolicyContext
 from srl.belief.normalize import RunningNorm
 from srl.belief.sdvt import SDVTImaginer
-from srl.belief.set import SetBelief
+from srl.belief.set import SetBelief, SetConfig
 from srl.config import group_config
 
 # None: the group's `none` entry builds nothing, so the agent runs without a belief / imaginary tasks.
 REGISTRY: dict[str, tuple[type[BeliefConfig], type[BeliefHead] | None]] = {
     "none": (BeliefConfig, None),
     "gru": (GRUConfig, GRUBelief),
-    "set": (BeliefConfig, SetBelief),
+    "set": (SetConfig, SetBelief),
     "gmm": (GMMConfig, GMMBelief),
 }
 IMAGINERS: dict[str, tuple[type[ImagineConfig], type[Imaginer] | None]] = {
@@ -65,5 +65,5 @@ def make_learner(belief_cfg: Any, imagine_cfg: Any, latent_dim: int, action_dim:
 
 
 __all__ = ["IMAGINERS", "REGISTRY", "Belief", "BeliefConfig", "BeliefHead", "BeliefLearner", "GMMConfig", "GRUConfig",
-           "ImagineConfig", "Imaginer", "LDMConfig", "PolicyContext", "RewardDecoder", "RunningNorm", "Transitions",
-           "imaginary_rewards", "make_belief", "make_imaginer", "make_learner"]
+           "ImagineConfig", "Imaginer", "LDMConfig", "PolicyContext", "RewardDecoder", "RunningNorm", "SetConfig",
+           "Transitions", "imaginary_rewards", "make_belief", "make_imaginer", "make_learner"]

@@ -25,7 +25,7 @@ class ImagineConfig:
     """Base schema of config group `imagine`; `name` is the registry key."""
 
     name: str = "none"
-    fraction: float = 0.5  # share of each batch's real meta-episodes relabelled with imaginary rewards
+    fraction: float = 0.5  # share of each batch's real meta-episodes relabelled with imaginary rewards (at least one)
     collect: float = 0.0  # share of collection meta-episodes acting in an imaginary task (their rewards r̂)
 
     def __post_init__(self) -> None:

@@ -1,4 +1,4 @@
-"""Running mean/variance normalisation of the detached belief before the actor and critic (SPEC §6)."""
+"""Running mean/variance normalisation of the belief (detached when an ELBO trains the head) before the actor and critic (SPEC §6)."""
 from __future__ import annotations
 
 import torch

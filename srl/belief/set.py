@@ -6,6 +6,8 @@ invariant to the order of the context. Regulariser kl_weight · KL(q ‖ N(0, I)
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -15,6 +17,14 @@ from srl.belief.base import Belief, BeliefConfig, BeliefHead, Transitions, at_pr
 MIN_VAR = 1e-7  # floor of a factor's σ_i², so its precision stays finite
 
 NaturalParams = tuple[Tensor, Tensor]  # (Λ, η), each (..., d)
+
+
+@dataclass
+class SetConfig(BeliefConfig):
+    """Schema of `belief=set`: PEARL mode (no decoder; the critic and the KL train the head) unless decoder=true."""
+
+    name: str = "set"
+    decoder: bool = False
 
 
 class SetBelief(BeliefHead):
