@@ -146,5 +146,6 @@ def test_a_failed_video_or_plot_leaves_the_old_file_and_no_temporary(tmp_path):
 def test_a_checkpoint_of_another_observation_or_action_shape_is_refused(obs_shape, action_dim, names):
     payload = {"obs_shape": [9, 84, 84], "action_dim": 6, "task": "dmc/walker_walk"}
     check_compatible(payload, (9, 84, 84), 6, Path("c.pt"))
-    with pytest.raises(CheckpointError, match=re.escape(names) + r".*Evaluate it on the task it was trained on \(task=dmc/walker"):
+    fix = r".*Evaluate it on the task it was trained on \(task=dmc/walker_walk\)"
+    with pytest.raises(CheckpointError, match=re.escape(names) + fix):
         check_compatible(payload, obs_shape, action_dim, Path("c.pt"))

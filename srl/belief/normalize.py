@@ -1,4 +1,5 @@
-"""Running mean/variance normalisation of the belief (detached when an ELBO trains the head) before the actor and critic (SPEC §6)."""
+"""Running mean/variance normalisation of the belief before the actor and critic (SPEC §6); the belief is detached
+when an ELBO trains the head."""
 from __future__ import annotations
 
 import torch
