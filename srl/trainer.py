@@ -178,9 +178,12 @@ class Trainer:
             check_payload(payload, path)
             check_compatible(payload, self.obs_shape, self.action_dim, path, resuming=True)
             changed = config_changes(payload["config"], self.config_yaml, ignore=("resume", *RESUME_OVERRIDES))
-            if changed:  # e.g. a checkpoint copied in from another run: the run's own config.yaml is followed
-                print(f"warning: {path} was saved under another config than {self.run_dir / 'config.yaml'} "
-                      f"({'; '.join(changed[:6])}); resuming with config.yaml.", file=sys.stderr)
+            if changed:  # a checkpoint copied in from another run, or a hand-edited config.yaml
+                # Resuming would delete this run's rows and episodes after the checkpoint's frame.
+                raise CheckpointError(
+                    f"{path} was saved under another config than {self.run_dir / 'config.yaml'} "
+                    f"({'; '.join(changed[:6])}): it is another run's checkpoint, or config.yaml was edited. Restore "
+                    f"this run's own checkpoint (or config.yaml), or start a new run directory; nothing was changed.")
             payload["path"] = str(path)
             return payload
         if problems:

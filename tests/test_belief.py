@@ -683,3 +683,66 @@ def test_a_head_breaking_its_contract_is_named_when_built(monkeypatch, head_cls,
     monkeypatch.setitem(REGISTRY, "broken", (GRUConfig, head_cls))
     with pytest.raises(ValueError, match=f"belief head {head_cls.__name__}: {message}"):
         make_belief(GRUConfig(name="broken"), D, A, "dmc")
+
+
+def zeroed_share(decoder, generate) -> float:
+    """The share of the decoder's transition inputs that are exactly 0 while `generate()` runs."""
+    seen = []
+    hook = decoder.transition_in.register_forward_hook(lambda module, args, out: seen.append(args[0]))
+    generate()
+    hook.remove()
+    return (torch.cat([x.flatten() for x in seen]) == 0).float().mean().item()
+
+
+@pytest.mark.parametrize("imagine", ["ldm relabelling", "ldm collection", "sdvt relabelling"])
+def test_decoder_dropout_stays_on_while_imaginary_rewards_are_generated(imagine):
+    torch.manual_seed(2)  # SPEC §6: the dropout is also active when generating imaginary rewards, in eval mode too
+    name = imagine.split()[0]
+    head = heads(p_drop=0.5)["gru" if name == "ldm" else "gmm"].eval()
+    imaginer = make_imaginer(LDMConfig(n_mix=2) if name == "ldm" else ImagineConfig(name="sdvt"), head)
+    B, n, L = 32, 2, 8
+    seq, mask = transitions(B, L), torch.ones(B, L)
+    sources = transitions(B * n, L).map(lambda x: x.unflatten(0, (B, n)))
+    if imagine == "ldm collection":
+        task = imaginer.task(sources.map(lambda x: x[:1]), torch.ones(1, n, L))
+        share = zeroed_share(head.decoder, lambda: [task.reward(seq.z[:1, t], seq.action[:1, t], seq.z_next[:1, t])
+                                                    for t in range(L) for _ in range(20)])
+    elif name == "ldm":
+        share = zeroed_share(head.decoder, lambda: imaginer(seq, mask, sources, torch.ones(B, n, L)))
+    else:
+        share = zeroed_share(head.decoder, lambda: imaginer(seq, mask))
+    assert share == pytest.approx(0.5, abs=0.05)
+
+
+def test_sdvt_imaginary_rewards_follow_the_recursion_by_hand(monkeypatch):
+    # r̃_t = r̂(z̃_t, z_t, a_t, z_{t+1}), z̃_t ~ q(z | h̃_t, ỹ), h̃_{t+1} = GRU(h̃_t; a_t, z_{t+1}, r̃_t), h̃_0 = 0
+    import srl.belief.gmm as gmm_module
+
+    monkeypatch.setattr(gmm_module, "rsample", lambda mu, logvar: mu + (0.5 * logvar).exp())  # ε = 1
+    torch.manual_seed(1)
+    head = make_belief(GMMConfig(n_subtasks=3, p_drop=0.0), D, A, "dmc")
+    seq, mask, y = transitions(1, 4), torch.ones(1, 4), torch.tensor([[0.2, 0.5, 0.3]])
+    got = head.imaginary_rewards(seq, mask, y)[0, :, 0]
+    rnn, h, want = head.rnn, torch.zeros(1, head.cfg.hidden_dim), []
+    with torch.no_grad():
+        for t in range(4):
+            mu, logvar = head.z_head(torch.cat([h, y], -1)).chunk(2, -1)
+            r = head.decoder(mu + (0.5 * logvar).exp(), seq.z[:, t], seq.action[:, t], seq.z_next[:, t])
+            want.append(r[0, 0])
+            x = torch.cat([rnn.embed_action(seq.action[:, t]), rnn.embed_latent(seq.z_next[:, t]),
+                           rnn.embed_reward(r)], -1)
+            h = rnn.gru(x[:, None], h[None])[1][0]
+    torch.testing.assert_close(got, torch.stack(want))
+
+
+def test_gmm_policy_belief_is_q_of_z_at_the_softmax_composition():
+    torch.manual_seed(0)  # the mean composition ω = softmax(logits(h)), not the logits nor a draw
+    head = make_belief(GMMConfig(n_subtasks=4), D, A, "dmc")
+    seq, mask = transitions(2, 5), torch.ones(2, 5)
+    mu, logvar = head(seq, mask)
+    with torch.no_grad():
+        h = head.rnn(seq, mask)
+        omega = torch.softmax(head.y_logits(h), -1)
+        want_mu, want_logvar = head.z_head(torch.cat([h, omega], -1)).chunk(2, -1)
+    torch.testing.assert_close(mu, want_mu)
+    torch.testing.assert_close(logvar, want_logvar)

@@ -215,6 +215,11 @@ def test_f_var_is_symmetric_bounded_and_starts_off_the_clamp():
     torch.testing.assert_close(f_ij, f_ji)
     assert ((f_ij > 1e-4) & (f_ij < 0.5)).all()  # neither clamp active at init, so θ gets a gradient
     with torch.no_grad():
+        weight = loss.f_var[-1].weight.clone()
+        loss.f_var[-1].weight.zero_()
+    torch.testing.assert_close(loss._f_var(zi, zj), torch.full((64,), 0.25))  # its bias starts at softplus⁻¹(μ_c/2)
+    with torch.no_grad():
+        loss.f_var[-1].weight.copy_(weight)
         loss.f_var[-1].bias.fill_(20.0)
     assert (loss._f_var(zi, zj) == 0.5).all()  # softplus ≈ 20, clamped to μ_c
     with torch.no_grad():

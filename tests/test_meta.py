@@ -221,6 +221,10 @@ def test_window_cuts_long_meta_episodes_and_keeps_indices_consistent():
         # A window that starts past step 0 only trains transitions after its burn-in.
         window_start = batch["meta_step"][i] - prefix[i]
         assert window_start == 0 or prefix[i] >= 2
+    # A window at step 0 has no burn-in: the steps after the prior are trained too.
+    steps = {int(s) for seed in range(10)
+             for s in replay.sample_meta(2, 128, np.random.default_rng(seed), window=6, burn_in=2)["meta_step"]}
+    assert {0, 1} <= steps
 
 
 def test_cut_windows_train_only_transitions_with_a_whole_nstep_target():
@@ -373,6 +377,24 @@ def test_imaginary_rows_get_relabelled_rewards_and_never_train_the_head():
     torch.testing.assert_close(ctx.reward[~imaginary], batch["reward"][~imaginary])
     assert ctx.metrics["imaginary_rows"] == pytest.approx(imaginary.float().mean().item())
     assert not ctx.reward.requires_grad and not ctx.context.requires_grad
+
+
+class StepImaginer(ConstantImaginer):
+    """r̃ = s + 1 at meta step s: each term of a relabelled n-step sum is told apart."""
+
+    def __call__(self, seq, mask, sources=None, sources_mask=None):
+        return (torch.arange(mask.shape[1]) + 1.0).view(1, -1, 1) * mask.unsqueeze(-1)
+
+
+def test_a_relabelled_nstep_reward_sums_the_imaginary_rewards_of_its_own_steps():
+    learner = tiny_learner("gru")
+    learner.imaginer = StepImaginer(ImagineConfig(name="step", fraction=1.0), learner.head)
+    replay = meta_replay(nstep=3)
+    fill(replay, [(0, 0, [3, 4]), (1, 1, [5, 2])])
+    batch = torch_batch(replay, num_meta=2, batch=64)
+    ctx = learner.policy_context(batch, encode_stub)
+    weight, prefix = batch["nstep_weight"], batch["prefix"]  # prefix = the row's meta step (no window)
+    torch.testing.assert_close(ctx.reward[:, 0], sum(weight[:, i] * (prefix + i + 1) for i in range(3)))
 
 
 def test_imaginary_rows_see_the_belief_of_their_imaginary_rewards():

@@ -543,13 +543,17 @@ def test_second_ctrl_c_stops_at_once():
     assert signal.getsignal(signal.SIGINT) is before
 
 
-def test_checkpoint_of_another_run_is_resumed_with_a_warning(tmp_path, capsys):
+def test_checkpoint_of_another_run_is_refused_and_the_runs_files_are_kept(tmp_path):
     train(tmp_path / "a")
-    cfg, text = config(tmp_path / "b", "seed=7")
-    shutil.copy(tmp_path / "a" / "checkpoint.pt", tmp_path / "b" / "checkpoint.pt")
-    Trainer(cfg, tmp_path / "b", text).close()
-    err = capsys.readouterr().err
-    assert "was saved under another config" in err and "seed: 1 (checkpoint) vs 7 (run)" in err, err
+    b = tmp_path / "b"
+    cfg, text = config(b, "seed=7")
+    Trainer(cfg, b, text).train()
+    shutil.copy(tmp_path / "a" / "checkpoint.prev.pt", b / "checkpoint.pt")  # frame 40 of another seed
+    before = {p: p.read_bytes() for p in b.rglob("*") if p.is_file()}
+    with pytest.raises(CheckpointError, match=r"saved under another config than .*\(seed: 1 \(checkpoint\) vs 7 "
+                                              r"\(run\)\): it is another run's checkpoint.*nothing was changed"):
+        Trainer(cfg, b, text)
+    assert {p: p.read_bytes() for p in b.rglob("*") if p.is_file()} == before
 
 
 def test_no_update_run_is_announced(tmp_path, capsys):
@@ -603,12 +607,16 @@ def test_checkpoint_of_another_architecture_is_refused_naming_it(tmp_path):
     run_dir = tmp_path / "b"
     cfg, text = config(run_dir, "agent.hidden_dim=48")
     (run_dir / "checkpoint.pt").write_bytes((tmp_path / "a" / "checkpoint.pt").read_bytes())
-    with pytest.raises(CheckpointError) as error:
-        Trainer(cfg, run_dir, text)
+    with pytest.raises(CheckpointError, match=r"agent.hidden_dim: 32 \(checkpoint\) vs 48 \(run\)"):
+        Trainer(cfg, run_dir, text)  # its config differs, so it is refused before its weights are read
+    assert (run_dir / "checkpoint.pt").read_bytes() == (tmp_path / "a" / "checkpoint.pt").read_bytes()
+    payload = load_checkpoint(run_dir / "checkpoint.pt")
+    agent = trainer_module.make_agent(cfg, (3, 32, 32), 2)
+    with pytest.raises(CheckpointError) as error:  # the weights' own refusal names the tensors
+        trainer_module.load_agent_state(agent, payload, text, run_dir / "checkpoint.pt")
     message = str(error.value)
     assert "another architecture" in message and "agent.hidden_dim: 32 (checkpoint) vs 48 (run)" in message
     assert re.search(r"actor\.[\w.]+ \(32, 16\) vs \(48, 16\)", message), message  # the tensors, by name
-    assert (run_dir / "checkpoint.pt").read_bytes() == (tmp_path / "a" / "checkpoint.pt").read_bytes()
 
 
 def test_a_meta_run_samples_only_whole_meta_episodes(tmp_path):
