@@ -235,8 +235,10 @@ print(json.dumps(getattr(bench, sys.argv[1])(**json.loads(sys.argv[2]))))
 def isolated(function: str, **kwargs: Any) -> dict:
     """srl.bench.<function>(**kwargs) in a fresh interpreter (as training runs: glibc keeping freed memory)."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
-    out = subprocess.run([sys.executable, "-c", _CHILD, function, json.dumps(kwargs)], check=True,
-                         capture_output=True, text=True, env=env)
+    out = subprocess.run([sys.executable, "-c", _CHILD, function, json.dumps(kwargs)], capture_output=True, text=True,
+                         env=env)
+    if out.returncode:
+        sys.exit(f"srl.bench: {function}({json.dumps(kwargs)}) failed in its own interpreter:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -298,6 +300,32 @@ def fidelity(task: str, frames: int, seeds: list[int], aux: str, overrides: list
         print(f"{precision}: mean over seeds {statistics.mean(values):.3f}")
 
 
+def _checked(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.Namespace:
+    """Refuse unknown losses, precisions and tasks and non-positive sizes before any measurement (exit 2)."""
+    from srl.envs.registry import UnknownTaskError, canonical
+
+    for aux in getattr(args, "aux", "none").split(","):
+        if aux not in REGISTRY:
+            parser.error(f"--aux {aux}: not a loss; the losses are {', '.join(REGISTRY)}")
+    for precision in getattr(args, "precision", "fp32").split(","):
+        if precision not in ("fp32", "bf16"):
+            parser.error(f"--precision {precision}: not fp32 or bf16")
+    for key in ("batch", "updates", "frames", "last"):
+        if getattr(args, key, 1) < 1:
+            parser.error(f"--{key} {getattr(args, key)}: must be a positive integer")
+    for key in ("warmup", "env_steps", "e2e_frames"):
+        if getattr(args, key, 0) < 0:
+            parser.error(f"--{key.replace('_', '-')} {getattr(args, key)}: must be zero or positive")
+    for key in ("task", "env_task"):
+        try:
+            canonical(getattr(args, key, "gridworld/5"))
+        except UnknownTaskError as e:
+            parser.error(f"--{key.replace('_', '-')}: {e}")
+    if not all(seed.isdigit() for seed in getattr(args, "seeds", "1").split(",")):
+        parser.error(f"--seeds {args.seeds}: must be comma-separated integers, e.g. 1,2")
+    return args
+
+
 def _device(parser: argparse.ArgumentParser, name: str) -> str:
     if name == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda: this torch build sees no CUDA device (install a CUDA build of torch, or use "
@@ -317,7 +345,7 @@ def main() -> None:
                                                               "agent.num_seed_frames=1000",
                                                               "agent.num_expl_steps=1000"],
                             help="train.py overrides (default: 32-pixel images, batch 64, 1000 seed frames)")
-        args = parser.parse_args(sys.argv[2:])
+        args = _checked(parser, parser.parse_args(sys.argv[2:]))
         fidelity(args.task, args.frames, [int(s) for s in args.seeds.split(",")], args.aux, args.overrides,
                  args.last)
         return
@@ -327,7 +355,7 @@ def main() -> None:
         parser.add_argument("--precision", default="fp32,bf16")
         parser.add_argument("--batch", type=int, default=256)
         parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
-        args = parser.parse_args(sys.argv[2:])
+        args = _checked(parser, parser.parse_args(sys.argv[2:]))
         keep_freed_memory()
         print_conv_layers(args.precision.split(","), args.batch, _device(parser, args.device))
         return
@@ -353,7 +381,7 @@ def main() -> None:
                         help="render.fast for the end-to-end run")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                         help="where the updates, the matmul peak and the end-to-end runs go (auto: cuda if any)")
-    args = parser.parse_args()
+    args = _checked(parser, parser.parse_args())
     device = _device(parser, args.device)
     episode_frames, seed_frames, e2e_precisions = None, 1000, args.precision.split(",")
     if args.quick:  # shorter everything, except what the command line set

@@ -253,6 +253,8 @@ class TrainConfig:
         check_value(self.replay.capacity >= meta_steps, "replay.capacity", self.replay.capacity,
                f"at least two meta-episodes (2 × meta.rollouts × the task's {self.task.episode_steps} steps = "
                f"{meta_steps})")
+        check_value(self.replay.capacity >= self.task.episode_steps, "replay.capacity", self.replay.capacity,
+                    f"at least one episode (the task's {self.task.episode_steps} steps): the ring stores whole episodes")
         check_value(not self.meta.oracle or self.meta.rollouts > 0, "meta.oracle", self.meta.oracle,
                "false unless meta-episodes are on (meta.rollouts=N)")
         for group in ("belief", "imagine"):
@@ -392,8 +394,8 @@ def typed_config(text: str) -> DictConfig:
         parent, _, name = e.full_key.rpartition(".")
         keys = list(OmegaConf.select(typed, parent) if parent else typed)
         raise ValueError(f"{e.full_key} is not a key of {parent or 'the training config'}. "
-                         f"{_did_you_mean(name, keys, f'{parent}.' if parent else '')}Fix the file or start a new "
-                         f"run directory.") from e
+                         f"{_did_you_mean(name, keys, f'{parent}.' if parent else '')}Drop or correct it where it is "
+                         f"set (a +key on the command line, or a hand edit of config.yaml).") from e
 
 
 @dataclass

@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
+import sys
 from pathlib import Path
 
 from srl.atomic import atomic_write_text
@@ -20,10 +21,32 @@ class CSVLog:
             with open(path, newline="") as f:
                 self.fields = next(csv.reader(f), None)
 
+    def _rows(self) -> list[tuple[float, dict]]:
+        """(frame, row) of every row; a last row that a crash cut short is dropped, any other bad one refused."""
+        with open(self.path, newline="") as f:
+            reader = csv.DictReader(f)
+            if "frame" not in (reader.fieldnames or []):
+                raise ValueError(f"{self.path} has no frame column, so srl did not write it: restore it, or move it "
+                                 f"away to start that log afresh.")
+            lines = [(reader.line_num, row) for row in reader]
+        rows = []
+        for i, (line, row) in enumerate(lines):
+            try:  # a short row has None for its missing fields; a long one, its extra fields under the key None
+                frame = float(row["frame"]) if None not in row and None not in row.values() else None
+            except ValueError:
+                frame = None
+            if frame is not None:
+                rows.append((frame, row))
+            elif i < len(lines) - 1:
+                raise ValueError(f"{self.path} line {line} is not a whole row of the log: restore the file, or "
+                                 f"delete that line.")
+            else:  # appends are the only writes: only the last row can be torn (e.g. zeros after a power cut)
+                print(f"warning: {self.path} ends in a row cut short (line {line}); dropped.", file=sys.stderr)
+        return rows
+
     def _rewrite(self, fields: list[str], last_frame: float = float("inf")) -> None:
         """Rewrite the file atomically under `fields`, keeping the rows logged at or before `last_frame`."""
-        with open(self.path, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if int(float(r["frame"])) <= last_frame]
+        rows = [row for frame, row in self._rows() if int(frame) <= last_frame]
         text = io.StringIO(newline="")
         writer = csv.DictWriter(text, fieldnames=fields)
         writer.writeheader()

@@ -50,6 +50,24 @@ def test_cuda_without_a_cuda_build_fails_clearly(command):
     assert "sees no CUDA device" in out.stderr and "--device cpu" in out.stderr
 
 
+@pytest.mark.parametrize("args,message", [
+    (["--aux", "none,bisim"], "--aux bisim: not a loss; the losses are none, srl,"),
+    (["--precision", "fp16"], "--precision fp16: not fp32 or bf16"),
+    (["--batch", "0"], "--batch 0: must be a positive integer"),
+    (["--env-task", "dmc/walker_wlak"], "--env-task: unknown task 'dmc/walker_wlak'. Did you mean: dmc/walker_walk,"),
+    (["convs", "--precision", "int8"], "--precision int8: not fp32 or bf16"),
+    (["fidelity", "--seeds", "a,b"], "--seeds a,b: must be comma-separated integers"),
+])
+def test_bad_arguments_are_refused_before_anything_is_measured(args, message):
+    out = subprocess.run([sys.executable, "-m", "srl.bench", *args], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and message in out.stderr and not out.stdout, out.stderr  # no matmul peak printed
+
+
+def test_a_failed_measurement_shows_its_own_error():
+    with pytest.raises(SystemExit, match=r"(?s)time_updates\(.*\) failed in its own interpreter:\n.*KeyError: 'bisim'"):
+        bench.isolated("time_updates", aux="bisim", precision="fp32", batch_size=2, updates=1, warmup=0, device="cpu")
+
+
 def test_quick_keeps_what_the_command_line_sets_and_benches_a_meta_rl_family_without_a_reference():
     """--quick shortens the defaults only: --e2e-frames 0 still skips the end-to-end run, --precision still holds.
     dmc/cheetah_vel is no dm_control task, so there is no DrQ-v2 loop to run beside it: srl's env alone."""

@@ -509,6 +509,25 @@ def test_csv_header_widens_for_metrics_that_appear_later(tmp_path):
         {"frame": "6", "skipped_updates": "", "critic_loss": "0.25", "aux/loss": "0.1"}]
 
 
+@pytest.mark.parametrize("tail", ["6,3", "\0" * 40])  # a row cut mid-write; the zeros a power cut can leave
+def test_a_log_whose_last_row_was_torn_resumes_without_it(tmp_path, capsys, tail):
+    path = tmp_path / "train.csv"
+    path.write_text("frame,episode,episode_reward\n2,1,0.5\n4,2,1.5\n" + tail)
+    CSVLog(path).truncate_after(10)
+    assert path.read_text() == "frame,episode,episode_reward\n2,1,0.5\n4,2,1.5\n"
+    assert f"{path} ends in a row cut short (line 4); dropped." in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("text,message", [("frame,episode_reward\n2,0.5\nx,1\n4,1.5\n", "line 3 is not a whole row"),
+                                          ("\0\0\0\n2,0.5\n", "has no frame column, so srl did not write it")])
+def test_a_log_broken_elsewhere_is_refused_naming_the_file_and_kept(tmp_path, text, message):
+    path = tmp_path / "train.csv"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=f"{re.escape(str(path))} {message}"):
+        CSVLog(path).truncate_after(10)
+    assert path.read_text() == text
+
+
 @pytest.mark.parametrize("resume_frame,kept", [(100, [0, 100]), (-1, [])])
 def test_a_resume_keeps_the_logs_up_to_its_checkpoint_frame_in_csv_and_tensorboard_alike(tmp_path, resume_frame, kept):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -572,6 +591,7 @@ def test_no_update_run_is_announced(tmp_path, capsys):
     ("task.discount=1.5", "task.discount=1.5 is invalid"),
     ("replay.prefetch=0", "replay.prefetch=0 is invalid"),
     ("num_eval_episodes=-1", "num_eval_episodes=-1 is invalid"),
+    ("replay.capacity=17", "at least one episode (the task's 20 steps): the ring stores whole episodes"),
     ("meta.rollouts=4 replay.capacity=100",
      "at least two meta-episodes (2 × meta.rollouts × the task's 20 steps = 160)"),
 ])
@@ -589,7 +609,8 @@ def test_bad_values_are_refused_before_anything_is_written(tmp_path, capsys, ove
 
 # Errors Hydra raises while composing never reach srl's code: only a real run shows that they too come without a
 # traceback (a wrong type: test_cli's agent.batch_size=abc).
-@pytest.mark.parametrize("override, message", [("+foo=1", "foo")])
+@pytest.mark.parametrize("override, message", [("+foo=1", "foo is not a key of the training config. Drop or correct "
+                                                          "it where it is set (a +key on the command line")])
 def test_bad_input_subprocess(tmp_path, override, message):
     run_dir = tmp_path / "existing"
     run_dir.mkdir()
