@@ -254,7 +254,8 @@ class TrainConfig:
                f"at least two meta-episodes (2 × meta.rollouts × the task's {self.task.episode_steps} steps = "
                f"{meta_steps})")
         check_value(self.replay.capacity >= self.task.episode_steps, "replay.capacity", self.replay.capacity,
-                    f"at least one episode (the task's {self.task.episode_steps} steps): the ring stores whole episodes")
+                    f"at least one episode (the task's {self.task.episode_steps} steps): the ring stores whole "
+                    f"episodes")
         check_value(not self.meta.oracle or self.meta.rollouts > 0, "meta.oracle", self.meta.oracle,
                "false unless meta-episodes are on (meta.rollouts=N)")
         for group in ("belief", "imagine"):
