@@ -55,8 +55,9 @@ class TaskConfig:
         modes = REWARD_MODES.get(self.suite, ("dense",))
         check_value(self.reward_mode in modes, "task.reward_mode", self.reward_mode,
                f"{' or '.join(modes)} on {self.suite} (the modes its envs read)")
+        check_value(self.stddev_init >= 0.0, "task.stddev_init", self.stddev_init, "zero or positive")
         check_value(self.stddev_init >= self.stddev_final >= 0.0, "task.stddev_final", self.stddev_final,
-               "in [0, stddev_init]")
+                    f"in [0, task.stddev_init] ([0, {self.stddev_init}])")
 
     @property
     def suite(self) -> str:

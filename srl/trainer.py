@@ -18,7 +18,7 @@ from tqdm import tqdm
 from srl.agent import DrQV2Agent, NonFiniteError, keep_freed_memory, resolve_device
 from srl.belief.imagine import IMAGINARY_TASK, ImaginaryTask
 from srl.belief.learner import RunningBelief, env_state
-from srl.checkpoint import (CheckpointError, check_compatible, check_payload, config_changes, load_agent_state,
+from srl.checkpoint import (EARLIER, CheckpointError, check_compatible, check_payload, config_changes, load_agent_state,
                             load_checkpoint, rng_state, save_checkpoint, set_rng_state)
 from srl.config import RESUME_OVERRIDES, TrainConfig
 from srl.drm import DrMAgent
@@ -170,10 +170,10 @@ class Trainer:
             try:
                 payload = load_checkpoint(path)
             except CheckpointError as e:
-                problems.append(str(e))
+                problems.append(str(e).replace(f" {EARLIER}", ""))  # this loop tries the earlier one itself
                 self._latest_is_torn = self._latest_is_torn or name == CHECKPOINT
                 if name == CHECKPOINT:
-                    print(f"warning: {e} Trying the previous checkpoint.", file=sys.stderr)
+                    print(f"warning: {problems[-1]} Trying the previous checkpoint.", file=sys.stderr)
                 continue
             check_payload(payload, path)
             check_compatible(payload, self.obs_shape, self.action_dim, path, resuming=True)

@@ -23,11 +23,11 @@ CFG_DIR = Path(__file__).resolve().parents[1] / "cfgs"
 
 
 HEADS = [name for name, (_, head) in REGISTRY.items() if head is not None]  # a new head gets every contract test
-SMALL = {"gmm": {"n_subtasks": 4}}
+SMALL = {"gmm": {"n_subtasks": 4}, "set": {"decoder": True}}  # set: the ELBO tests need its decoder
 
 
 def heads(**overrides):
-    return {name: make_belief(REGISTRY[name][0](name=name, **SMALL.get(name, {}), **overrides), D, A, "dmc")
+    return {name: make_belief(REGISTRY[name][0](name=name, **{**SMALL.get(name, {}), **overrides}), D, A, "dmc")
             for name in HEADS}
 
 
@@ -158,7 +158,7 @@ def test_loss_is_finite_and_trains_head_and_decoder(name, decoder):
         # The reconstruction alone (no regulariser) must reach the head through the belief samples.
         torch.manual_seed(3)
         quiet = {"cat_coef": 0.0, "occ_coef": 0.0} if name == "gmm" else {}
-        head = make_belief(REGISTRY[name][0](name=name, **{**SMALL.get(name, {}), **quiet}, decoder=True,
+        head = make_belief(REGISTRY[name][0](name=name, **{**SMALL.get(name, {}), **quiet, "decoder": True},
                                              n_prefixes=4, kl_weight=0.0), D, A, "dmc")
         head.loss(seq, mask)[0].backward()
         decoder_params = {id(p) for p in head.decoder.parameters()}

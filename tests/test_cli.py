@@ -378,7 +378,7 @@ def test_a_refused_resume_leaves_the_run_directory_as_it_was(trained_run, tmp_pa
     before = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
     result = run("train.py", f"resume={run_dir}", "num_train_frames=400", timeout=120)
     assert result.returncode == 2 and f"no usable checkpoint in {run_dir}" in result.stderr, result.stderr[-2000:]
-    assert "now records" not in result.stderr
+    assert "now records" not in result.stderr and "Use an earlier checkpoint" not in result.stderr  # none is left
     assert {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()} == before  # config.yaml included
 
 

@@ -211,6 +211,23 @@ def test_a_row_cut_mid_write_is_not_an_evaluation(tmp_path):
     np.testing.assert_allclose(final["dmc/walker_walk"]["srl"], [0.2])  # the 20k row written whole, not 0.045
 
 
+def test_a_value_that_is_not_a_number_is_named_with_its_line(tmp_path):
+    run = write_run(tmp_path, "dmc/walker_walk", "srl", 0, [0, "abc", 200])
+    with pytest.raises(CompareError, match=r"eval.csv line 3: its episode_reward 'abc' is not a number"):
+        scores_of([run])
+
+
+def test_the_report_goes_to_a_directory_and_a_run_without_config_is_named(tmp_path, capsys):
+    write_run(tmp_path / "runs", "dmc/walker_walk", "srl", 0, [0, 100])
+    (config := next((tmp_path / "runs").iterdir()) / "config.yaml").rename(config.with_suffix(".bak"))
+    write_run(tmp_path / "runs", "dmc/walker_walk", "srl", 1, [0, 200])
+    compare([tmp_path / "runs"], tmp_path / "out", reps=REPS)
+    assert f"{config.parent} holds eval.csv but no config.yaml" in capsys.readouterr().err
+    (tmp_path / "a_file").write_text("")
+    with pytest.raises(CompareError, match="--out .*a_file is a file: name a directory for the report"):
+        compare([tmp_path / "runs"], tmp_path / "a_file", reps=REPS)
+
+
 def test_a_duplicate_seed_counts_once(tmp_path):
     task = "dmc/walker_run"
     write_run(tmp_path, task, "srl", 1, [0, 100, 200], name="a")

@@ -591,6 +591,7 @@ def test_no_update_run_is_announced(tmp_path, capsys):
     ("task.discount=1.5", "task.discount=1.5 is invalid"),
     ("replay.prefetch=0", "replay.prefetch=0 is invalid"),
     ("num_eval_episodes=-1", "num_eval_episodes=-1 is invalid"),
+    ("task.stddev_init=-1", "task.stddev_init=-1.0 is invalid: it must be zero or positive"),
     ("replay.capacity=17", "at least one episode (the task's 20 steps): the ring stores whole episodes"),
     ("meta.rollouts=4 replay.capacity=100",
      "at least two meta-episodes (2 × meta.rollouts × the task's 20 steps = 160)"),

@@ -193,6 +193,8 @@ def compare(paths: Sequence[Path | str], out: Optional[Path | str] = None, metri
     if reps < 1:
         raise CompareError(f"--reps must be at least 1, got {reps}.")
     out = Path(out) if out is not None else Path(paths[0]) / "compare"
+    if out.exists() and not out.is_dir():
+        raise CompareError(f"--out {out} is a file: name a directory for the report (created if missing).")
     runs = load_runs(paths, group_by)
     if not any(r.included for r in runs):
         raise CompareError(f"all {len(runs)} runs found have no eval rows (crashed before their first eval).")
@@ -223,7 +225,10 @@ def compare(paths: Sequence[Path | str], out: Optional[Path | str] = None, metri
         _improvement_section(poi, methods),
     ]) + "\n"
 
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CompareError(f"cannot create the report directory {out}: {e.strerror}. Choose another with --out.") from e
     atomic_write_text(out / "summary.md", md)
     atomic_write_text(out / "summary.csv", _tidy(table, poi).to_csv(index=False))
     colors = dict(zip(methods, sns.color_palette("colorblind", len(methods))))

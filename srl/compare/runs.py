@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,6 +72,9 @@ def find_run_dirs(paths: Sequence[Path]) -> list[Path]:
                 found.append(Path(dirpath).resolve())
                 dirnames.clear()  # a run dir holds videos and checkpoints, never further runs
             else:
+                if "eval.csv" in filenames:
+                    print(f"warning: {dirpath} holds eval.csv but no config.yaml, which names a run's method, task "
+                          f"and seed: left out.", file=sys.stderr)
                 dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
     if not found:
         raise CompareError(f"no runs found in {', '.join(map(str, paths))}: searched (recursively, skipping hidden "
@@ -90,6 +94,13 @@ def _read_evals(path: Path, eval_every: int) -> pd.DataFrame:
     # with (its reward may be cut to fewer digits), or its reward.
     if not csv.read_bytes().endswith(b"\n"):
         evals = evals.iloc[:-1]
+    for column in ("frame", "episode_reward"):
+        values = pd.to_numeric(evals[column], errors="coerce")
+        if (bad := values.isna() & evals[column].notna()).any():  # the row after the header is line 2
+            raise CompareError(f"{csv} line {bad.to_numpy().argmax() + 2}: its {column} "
+                               f"{evals[column][bad].iloc[0]!r} is not a number. Restore the file, or delete that "
+                               f"line.")
+        evals[column] = values
     evals = evals.dropna(subset=["frame", "episode_reward"]).sort_values("frame", kind="stable")
     # The trainer evaluates at the first episode end past each multiple of eval_every_frames, so runs whose
     # episodes end early disagree on exact frames; snapping to the grid lines them up. The latest eval wins a tie.
