@@ -97,6 +97,9 @@ def main() -> int:
     parser.add_argument("--oracle", action="store_true", help="also train gru on train + test goals (a ceiling)")
     parser.add_argument("overrides", nargs="*", help="extra train.py overrides for every run")
     args = parser.parse_args()
+    for key in ("seeds", "frames", "workers", "reps", "sample_repeats"):
+        if getattr(args, key) < 1:
+            parser.error(f"--{key.replace('_', '-')} {getattr(args, key)}: must be a positive integer")
     out = (args.out or ROOT / "runs" / "meta_check" / time.strftime("%Y.%m.%d_%H%M%S")).resolve()
     out.mkdir(parents=True, exist_ok=True)
     methods = {**METHODS, **(ORACLE if args.oracle else {})}

@@ -65,7 +65,8 @@ class TaskConfig:
 
     @property
     def episode_steps(self) -> int:
-        return self.episode_frames // self.action_repeat
+        """Agent steps of a whole episode; its last repeat runs the frames left, so it rounds up."""
+        return -(-self.episode_frames // self.action_repeat)
 
 
 @dataclass
@@ -280,6 +281,10 @@ class TrainConfig:
 
 
 AGENT_SCHEMAS: dict[str, type] = {"drqv2": AgentConfig, "drm": DrMConfig}
+# Config keys that runs of one method may differ in without changing what they learn (prefixes end in "."): the
+# seed, and what only records or paces the run.
+BOOKKEEPING = ("seed", "resume", "device", "render.backend", "save_video", "checkpoint_every_frames",
+               "log_every_updates", "wandb.", "replay.save", "replay.prefetch")
 # What `resume=` may change: where the run goes on (EGL and OSMesa render the same pixels), how long.
 RESUME_OVERRIDES = ("device", "render.backend", "num_train_frames")
 
@@ -335,10 +340,12 @@ def config_from_yaml(text: str) -> TrainConfig:
 
 
 def config_diff(old: dict, new: dict, labels: tuple[str, str], ignore: tuple[str, ...] = ()) -> list[str]:
-    """'key: old (label) vs new (label)' for every dotted key whose value differs, the `ignore` keys aside."""
+    """'key: old (label) vs new (label)' for every dotted key whose value differs, the `ignore` keys (and those under
+    an `ignore` entry ending in ".") aside."""
     a, b = _flatten(old), _flatten(new)
+    prefixes = tuple(k for k in ignore if k.endswith("."))
     return [f"{k}: {a.get(k)!r} ({labels[0]}) vs {b.get(k)!r} ({labels[1]})"
-            for k in sorted(set(a) | set(b)) if k not in ignore and a.get(k) != b.get(k)]
+            for k in sorted(set(a) | set(b)) if k not in ignore and not k.startswith(prefixes) and a.get(k) != b.get(k)]
 
 
 def _flatten(tree: dict, prefix: str = "") -> dict[str, object]:
@@ -349,6 +356,14 @@ def _flatten(tree: dict, prefix: str = "") -> dict[str, object]:
         else:
             out[f"{prefix}{key}"] = value
     return out
+
+
+def _drqv2_schedule(task: str) -> bool:
+    """Whether the task's suite takes DrQ-v2's difficulty schedules (DMC, gym), so that task.difficulty names one."""
+    from srl.envs.registry import SUITES, suite_config
+
+    suite = task.partition("/")[0]
+    return suite not in SUITES or "difficulty" in suite_config(suite)
 
 
 def typed_config(text: str) -> DictConfig:
@@ -388,6 +403,8 @@ def typed_config(text: str) -> DictConfig:
         del raw.belief["embed_dim"]  # runs from before it moved to the recurrent heads' schema carry it
     if "meta" in raw and "bamdp" not in raw.meta:  # runs from before meta.bamdp trained rollouts as episodes
         typed.meta.bamdp = False
+    if raw.get("task", {}).get("difficulty") and not _drqv2_schedule(str(raw.task.get("name", ""))):
+        del raw.task["difficulty"]  # runs from before it was emptied name `easy`, which chose no schedule there
     try:
         return OmegaConf.merge(typed, raw)
     except ConfigKeyError as e:  # a hand-edited key: OmegaConf's message has no close match
@@ -397,7 +414,8 @@ def typed_config(text: str) -> DictConfig:
         keys = list(OmegaConf.select(typed, parent) if parent else typed)
         raise ValueError(f"{e.full_key} is not a key of {parent or 'the training config'}. "
                          f"{_did_you_mean(name, keys, f'{parent}.' if parent else '')}Drop or correct it where it is "
-                         f"set (a +key on the command line, or a hand edit of config.yaml).") from e
+                         f"set (a +key on the command line, a hand edit of config.yaml); a checkpoint of a newer srl "
+                         f"needs that version.") from e
 
 
 @dataclass

@@ -21,13 +21,13 @@ class CSVLog:
             with open(path, newline="") as f:
                 self.fields = next(csv.reader(f), None)
 
-    def _rows(self) -> list[tuple[float, dict]]:
+    def rows(self) -> list[tuple[float, dict]]:
         """(frame, row) of every row; a last row that a crash cut short is dropped, any other bad one refused."""
         with open(self.path, newline="") as f:
             reader = csv.DictReader(f)
             if "frame" not in (reader.fieldnames or []):
-                raise ValueError(f"{self.path} has no frame column, so srl did not write it: restore it, or move it "
-                                 f"away to start that log afresh.")
+                raise ValueError(f"{self.path} has no frame column: restore it, or move it away to start that log "
+                                 f"afresh.")
             lines = [(reader.line_num, row) for row in reader]
         rows = []
         for i, (line, row) in enumerate(lines):
@@ -46,7 +46,7 @@ class CSVLog:
 
     def _rewrite(self, fields: list[str], last_frame: float = float("inf")) -> None:
         """Rewrite the file atomically under `fields`, keeping the rows logged at or before `last_frame`."""
-        rows = [row for frame, row in self._rows() if int(frame) <= last_frame]
+        rows = [row for frame, row in self.rows() if int(frame) <= last_frame]
         text = io.StringIO(newline="")
         writer = csv.DictWriter(text, fieldnames=fields)
         writer.writeheader()
@@ -56,7 +56,10 @@ class CSVLog:
 
     def truncate_after(self, frame: int) -> None:
         """Drop rows logged after `frame` (written after the checkpoint a resumed run continues from; -1: all)."""
-        if self.fields is not None:
+        if frame < 0:  # the log starts afresh, unread: its first write may be what a crash tore
+            self.path.unlink(missing_ok=True)
+            self.fields = None
+        elif self.fields is not None:
             self._rewrite(self.fields, frame)
 
     def write(self, row: dict) -> None:

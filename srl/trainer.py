@@ -1,7 +1,6 @@
 """The training loop: act, store, update, evaluate, log, checkpoint. The only module that knows all the others."""
 from __future__ import annotations
 
-import csv
 import random
 import sys
 import time
@@ -20,11 +19,11 @@ from srl.belief.imagine import IMAGINARY_TASK, ImaginaryTask
 from srl.belief.learner import RunningBelief, env_state
 from srl.checkpoint import (EARLIER, CheckpointError, check_compatible, check_payload, config_changes, load_agent_state,
                             load_checkpoint, rng_state, save_checkpoint, set_rng_state)
-from srl.config import RESUME_OVERRIDES, TrainConfig
+from srl.config import BOOKKEEPING, RESUME_OVERRIDES, TrainConfig
 from srl.drm import DrMAgent
 from srl.envs import make_env
 from srl.evaluate import run_episodes, run_meta_splits
-from srl.logger import Logger
+from srl.logger import CSVLog, Logger
 from srl.replay import ReplayBuffer, ReplayLoader
 from srl.signals import StopSignals
 from srl.tasks import Task, make_family
@@ -177,7 +176,9 @@ class Trainer:
                 continue
             check_payload(payload, path)
             check_compatible(payload, self.obs_shape, self.action_dim, path, resuming=True)
-            changed = config_changes(payload["config"], self.config_yaml, ignore=("resume", *RESUME_OVERRIDES))
+            # Another seed is another run; the rest of BOOKKEEPING (e.g. save_video) a hand edit may change.
+            changed = config_changes(payload["config"], self.config_yaml,
+                                     ignore=(*RESUME_OVERRIDES, *(k for k in BOOKKEEPING if k != "seed")))
             if changed:  # a checkpoint copied in from another run, or a hand-edited config.yaml
                 # Resuming would delete this run's rows and episodes after the checkpoint's frame.
                 raise CheckpointError(
@@ -197,8 +198,7 @@ class Trainer:
         log = self.run_dir / "train.csv"
         if not log.is_file():
             return
-        with open(log, newline="") as f:
-            frames = [int(float(row["frame"])) for row in csv.DictReader(f)]
+        frames = [int(frame) for frame, _ in CSVLog(log).rows()]
         repeat = self.cfg.task.action_repeat
         first_save = min(self.cfg.checkpoint_every_steps * repeat, self.cfg.frames)
         # The first save follows the (meta-)episode that ends at or after first_save, before the next one starts.

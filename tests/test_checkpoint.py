@@ -141,11 +141,11 @@ def test_a_failed_video_or_plot_leaves_the_old_file_and_no_temporary(tmp_path):
     assert plot.read_bytes() == old and old.startswith(b"\x89PNG") and not list(tmp_path.glob(".*"))
 
 
-@pytest.mark.parametrize("obs_shape,action_dim,names", [((9, 84, 84), 2, "and 6-d actions"),
-                                                        ((3, 84, 84), 6, "observations (9, 84, 84) and")])
+@pytest.mark.parametrize("obs_shape,action_dim,names", [((9, 84, 84), 2, "has observations (9, 84, 84) and 2-d"),
+                                                        ((3, 84, 84), 6, "has observations (3, 84, 84) and 6-d")])
 def test_a_checkpoint_of_another_observation_or_action_shape_is_refused(obs_shape, action_dim, names):
     payload = {"obs_shape": [9, 84, 84], "action_dim": 6, "task": "dmc/walker_walk"}
     check_compatible(payload, (9, 84, 84), 6, Path("c.pt"))
     fix = r".*Evaluate it on the task it was trained on \(task=dmc/walker_walk\)"
-    with pytest.raises(CheckpointError, match=re.escape(names) + fix):
+    with pytest.raises(CheckpointError, match=re.escape(names) + ".*" + fix):
         check_compatible(payload, obs_shape, action_dim, Path("c.pt"))

@@ -204,11 +204,14 @@ def test_bad_input_fails_clearly_and_writes_nothing(tmp_path, override, message)
 
 
 def test_run_from_an_older_srl_resumes_in_place(trained_run, tmp_path):
-    """A run whose config.yaml predates a new key (here `compile`) is the same run when the key is at its default."""
+    """A run whose config.yaml predates a new key (here `compile`) is the same run when the key is at its default,
+    and one from before the gridworld's task.difficulty was emptied (it named `easy`, a schedule it never had)."""
     run_dir = tmp_path / "old"
     shutil.copytree(trained_run, run_dir)
     config = run_dir / "config.yaml"
-    config.write_text("".join(line for line in config.read_text().splitlines(True) if not line.startswith("compile:")))
+    old = "".join(line for line in config.read_text().splitlines(True) if not line.startswith("compile:"))
+    assert "  difficulty: ''\n" in old
+    config.write_text(old.replace("  difficulty: ''\n", "  difficulty: easy\n"))
     result = run("train.py", *TINY, "aux=srl", "num_train_frames=300", "eval_every_frames=150",
                  "checkpoint_every_frames=100", "log_every_updates=1", f"hydra.run.dir={run_dir}")
     assert result.returncode == 0, result.stderr[-3000:]

@@ -25,6 +25,7 @@ from hydra import compose, initialize_config_dir
 from srl import cli
 from srl.agent import NonFiniteError
 from srl.checkpoint import CheckpointError, load_checkpoint
+from srl.config import config_from_yaml
 import srl.trainer as trainer_module
 from srl.logger import CSVLog
 from srl.replay import ReplayBuffer
@@ -116,12 +117,16 @@ def test_restart_before_first_checkpoint_drops_stale_rows_and_episodes(tmp_path,
     assert len(list((run_dir / "replay").glob("*.npz"))) == len(train_rows) == trainer.episode
 
 
-def test_a_run_whose_checkpoints_were_deleted_is_refused_not_restarted(tmp_path):
+@pytest.mark.parametrize("torn", [False, True])
+def test_a_run_whose_checkpoints_were_deleted_is_refused_not_restarted(tmp_path, torn):
     """Restarting from 0 would drop the logs and replay of a run that did checkpoint (e.g. rsync without *.pt)."""
     run_dir = tmp_path / "r"
     train(run_dir)
     for name in ("checkpoint.pt", "checkpoint.prev.pt"):
         (run_dir / name).unlink()
+    if torn:  # a crash also tore train.csv's last row
+        with open(run_dir / "train.csv", "ab") as f:
+            f.write(b"\0" * 30)
     before = {p.name: p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()}
     with pytest.raises(CheckpointError, match="were moved or deleted. Restore them to resume"):
         train(run_dir)
@@ -519,13 +524,31 @@ def test_a_log_whose_last_row_was_torn_resumes_without_it(tmp_path, capsys, tail
 
 
 @pytest.mark.parametrize("text,message", [("frame,episode_reward\n2,0.5\nx,1\n4,1.5\n", "line 3 is not a whole row"),
-                                          ("\0\0\0\n2,0.5\n", "has no frame column, so srl did not write it")])
+                                          ("\0\0\0\n2,0.5\n", "has no frame column: restore it, or move it")])
 def test_a_log_broken_elsewhere_is_refused_naming_the_file_and_kept(tmp_path, text, message):
     path = tmp_path / "train.csv"
     path.write_text(text)
     with pytest.raises(ValueError, match=f"{re.escape(str(path))} {message}"):
         CSVLog(path).truncate_after(10)
     assert path.read_text() == text
+
+
+def test_a_fresh_start_over_a_log_torn_at_its_first_write_starts_it_afresh(tmp_path):
+    run_dir = tmp_path / "r"
+    run_dir.mkdir()
+    (run_dir / "eval.csv").write_bytes(b"\0" * 12)  # the frame-0 evaluation's write, before any checkpoint
+    train(run_dir)
+    assert frames(run_dir / "eval.csv")[0] == 0 and "episode_reward" in rows(run_dir / "eval.csv")[0]
+
+
+def test_a_resume_takes_bookkeeping_edited_into_config_yaml(tmp_path):
+    run_dir = tmp_path / "r"
+    train(run_dir)
+    edited = (run_dir / "config.yaml").read_text().replace("save_video: false", "save_video: true")
+    assert edited != (run_dir / "config.yaml").read_text()
+    (run_dir / "config.yaml").write_text(edited)
+    trainer = Trainer(config_from_yaml(edited), run_dir, edited)  # resumed, not refused as another run's
+    assert trainer.frame > 0 and trainer.cfg.save_video
 
 
 @pytest.mark.parametrize("resume_frame,kept", [(100, [0, 100]), (-1, [])])
@@ -593,6 +616,7 @@ def test_no_update_run_is_announced(tmp_path, capsys):
     ("num_eval_episodes=-1", "num_eval_episodes=-1 is invalid"),
     ("task.stddev_init=-1", "task.stddev_init=-1.0 is invalid: it must be zero or positive"),
     ("replay.capacity=17", "at least one episode (the task's 20 steps): the ring stores whole episodes"),
+    ("task.action_repeat=3 agent.batch_size=4 replay.capacity=6", "the task's 7 steps"),  # 20 frames: 6 × 3 + 2
     ("meta.rollouts=4 replay.capacity=100",
      "at least two meta-episodes (2 × meta.rollouts × the task's 20 steps = 160)"),
 ])

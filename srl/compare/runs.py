@@ -12,12 +12,10 @@ import numpy as np
 import pandas as pd
 from omegaconf import OmegaConf
 
+from srl.config import BOOKKEEPING
 from srl.tasks import OWN_DMC_REWARDS
 
 COLUMNS = {"return": "episode_reward", "success": "success_rate"}
-# Config keys that runs of one method may differ in without changing what they learn (prefixes end in ".").
-BOOKKEEPING = ("seed", "resume", "device", "render.backend", "save_video", "checkpoint_every_frames",
-               "log_every_updates", "wandb.", "replay.save", "replay.prefetch")
 DMC_EPISODE_FRAMES = 1000  # dm_control's episode, for a config.yaml without task.episode_frames
 META_SUFFIX = "@meta"  # on the task of a meta-RL run (meta.rollouts > 0)
 FEW_RUNS = 5  # below this many runs a percentile bootstrap CI covers the mean far less often than 95%
