@@ -297,3 +297,19 @@ def test_background_sampling_while_adding_never_sees_torn_episodes():
         assert (obs_ids == action[:, :1] % 256).all() and (next_ids == action[:, :1] % 256).all()
         assert (seq_ids == action[:, None, :1] % 256).all()
         assert (obs_steps[:, -1] == action[:, 1]).all()
+
+
+def test_the_next_episode_after_delete_episodes_from_takes_the_cut_index(tmp_path):
+    def fill(replay, n):
+        for _ in range(n):
+            replay.add_first(np.zeros((3, 2, 2), np.uint8))
+            replay.add(np.zeros(2), 0.0, 1.0, np.zeros((3, 2, 2), np.uint8))
+            replay.end_episode()
+
+    fill(ReplayBuffer(100, (3, 2, 2), 2, 1, 1, 0.9, save_dir=tmp_path), 5)
+    replay = ReplayBuffer(100, (3, 2, 2), 2, 1, 1, 0.9, save_dir=tmp_path)
+    replay.delete_episodes_from(3)
+    replay.load()
+    assert replay.next_index == 3
+    fill(replay, 1)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"0000000{i}_1.npz" for i in range(4)]

@@ -12,12 +12,14 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from srl.config import AgentConfig, ReplayConfig, TaskConfig, TrainConfig
+from srl.config import AgentConfig, RenderConfig, ReplayConfig, TaskConfig, TrainConfig
+from srl.envs import make_env
+from srl.envs.gridworld import GridWorld
 from srl.envs.registry import task_preset
 from srl.losses.base import AuxConfig
 from srl.trainer import Trainer, make_agent
-from srl.visualize import (closest_pairs, discounted_return_to_go, first_occurrences, mean_pair_distance, pca_2d,
-                           saliency, value_gradient)
+from srl.visualize import (closest_pairs, collect_rollouts, discounted_return_to_go, first_occurrences,
+                           mean_pair_distance, pca_2d, saliency, value_gradient, visualize)
 
 ROOT = Path(__file__).resolve().parents[1]
 IMAGE = 36  # gridworld drawn small: the encoder and its updates cost a fraction of 84 px on a CPU
@@ -139,3 +141,26 @@ def test_eval_viz_writes_the_figures_and_json(tiny_run):
     assert all(p["j"] - p["i"] >= 1 for p in pairs)
     assert len(summary["saliency_states"]) <= 4
     assert json.loads((tiny_run / "eval.json").read_text())["viz"] == str(viz)
+
+
+def test_collect_rollouts_keeps_the_states_acted_in_with_the_policy_mean():
+    seen = []
+
+    class Recorder:
+        def act(self, obs, step, eval_mode, context=None, sample=False):
+            seen.append((obs.copy(), eval_mode))
+            return np.array([1.0, 0.0], np.float32)
+
+    out = collect_rollouts(GridWorld(3, episode_steps=4, image_size=16), Recorder(), episodes=2, step=0, discount=0.9)
+    assert len(out.obs) == 8 and all(mode for _, mode in seen)
+    np.testing.assert_array_equal(out.obs, np.stack([o for o, _ in seen]))
+    assert out.step.tolist() == [0, 1, 2, 3] * 2 and out.episode.tolist() == [0] * 4 + [1] * 4
+
+
+def test_visualize_spreads_the_saliency_states_over_the_rollouts(tmp_path):
+    cfg = tiny_config()
+    env = make_env(cfg.task, RenderConfig(), 0)
+    agent = make_agent(cfg, env.observation_space.shape, env.action_space.shape[0])
+    summary = visualize(env, agent, tmp_path, 0, 0.95, episodes=1, pairs=2, min_gap=1, saliency_states=3, header={})
+    n = summary["states"]
+    assert summary["saliency_states"] == sorted({0, round((n - 1) / 2), n - 1})
