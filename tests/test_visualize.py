@@ -151,7 +151,8 @@ def test_collect_rollouts_keeps_the_states_acted_in_with_the_policy_mean():
             seen.append((obs.copy(), eval_mode))
             return np.array([1.0, 0.0], np.float32)
 
-    out = collect_rollouts(GridWorld(3, episode_steps=4, image_size=16), Recorder(), episodes=2, step=0, discount=0.9)
+    env = GridWorld(3, episode_steps=4, image_size=16, terminate_on_goal=False)  # every episode runs 4 steps
+    out = collect_rollouts(env, Recorder(), episodes=2, step=0, discount=0.9)
     assert len(out.obs) == 8 and all(mode for _, mode in seen)
     np.testing.assert_array_equal(out.obs, np.stack([o for o, _ in seen]))
     assert out.step.tolist() == [0, 1, 2, 3] * 2 and out.episode.tolist() == [0] * 4 + [1] * 4
