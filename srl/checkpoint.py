@@ -11,10 +11,9 @@ from typing import TYPE_CHECKING, BinaryIO
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 
 from srl.atomic import atomic_write
-from srl.config import config_diff, typed_config
+from srl.config import config_diff
 
 if TYPE_CHECKING:
     from srl.agent import DrQV2Agent
@@ -128,8 +127,7 @@ def check_compatible(payload: dict, obs_shape: tuple[int, ...], action_dim: int,
 def config_changes(checkpoint_yaml: str, run_yaml: str, ignore: tuple[str, ...] = ("resume",)) -> list[str]:
     """'key: value (checkpoint) vs value (run)' for every setting that differs, the `ignore` keys aside; a key one of
     them lacks (written by an older srl) counts at its default."""
-    return config_diff(OmegaConf.to_container(typed_config(checkpoint_yaml)),
-                       OmegaConf.to_container(typed_config(run_yaml)), ("checkpoint", "run"), ignore)
+    return config_diff(checkpoint_yaml, run_yaml, ("checkpoint", "run"), ignore)
 
 
 def load_agent_state(agent: DrQV2Agent, payload: dict, config_yaml: str, path: Path) -> None:

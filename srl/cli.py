@@ -132,7 +132,7 @@ def fail(message: str, code: int = 2) -> NoReturn:
 
 def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[TrainConfig, str]:
     """The validated config and its YAML: a new run's, or the stored one of the run being resumed."""
-    from srl.config import RESUME_OVERRIDES, config_diff, config_from_yaml, typed_config
+    from srl.config import RESUME_OVERRIDES, config_diff, config_from_yaml
 
     stored = run_dir / "config.yaml"
     composed = OmegaConf.to_yaml(cfg, resolve=True)
@@ -145,9 +145,7 @@ def resolve_run(cfg: DictConfig, run_dir: Path) -> tuple[TrainConfig, str]:
         elif cfg.resume is not None:
             text = _with_resume_overrides(text, cfg)
         else:
-            # Both with their schema defaults filled in: a key added to srl since the run started is no change.
-            changed = config_diff(OmegaConf.to_container(typed_config(text)),
-                                  OmegaConf.to_container(typed_config(composed)), ("run", "now"), ignore=("resume",))
+            changed = config_diff(text, composed, ("run", "now"), ignore=("resume",))
             if changed:
                 raise UserError(f"{run_dir} already holds a run with a different config ({'; '.join(changed)}). "
                                 f"Choose a new run directory, or resume it unchanged with resume={run_dir} (which "

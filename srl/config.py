@@ -339,10 +339,13 @@ def config_from_yaml(text: str) -> TrainConfig:
     return OmegaConf.to_object(typed_config(text))
 
 
-def config_diff(old: dict, new: dict, labels: tuple[str, str], ignore: tuple[str, ...] = ()) -> list[str]:
-    """'key: old (label) vs new (label)' for every dotted key whose value differs, the `ignore` keys (and those under
-    an `ignore` entry ending in ".") aside."""
-    a, b = _flatten(old), _flatten(new)
+def config_diff(old: str, new: str, labels: tuple[str, str], ignore: tuple[str, ...] = ()) -> list[str]:
+    """'key: old (label) vs new (label)' for every dotted key whose value differs between two config YAMLs, the
+    `ignore` keys (and those under an entry ending in ".") aside; both typed, so a key an older srl lacks counts at
+    its default."""
+    from omegaconf import OmegaConf
+
+    a, b = (_flatten(OmegaConf.to_container(typed_config(text))) for text in (old, new))
     prefixes = tuple(k for k in ignore if k.endswith("."))
     return [f"{k}: {a.get(k)!r} ({labels[0]}) vs {b.get(k)!r} ({labels[1]})"
             for k in sorted(set(a) | set(b)) if k not in ignore and not k.startswith(prefixes) and a.get(k) != b.get(k)]
