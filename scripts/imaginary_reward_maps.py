@@ -75,20 +75,25 @@ def cell_latents(env, agent, size: int, frame_stack: int) -> torch.Tensor:
     return torch.cat(latents)
 
 
+@torch.no_grad()
 def final_belief(env, agent, task, rollouts: int, step: int) -> torch.Tensor:
-    """μ (d,) of the belief after one meta-episode the policy acts with draws at the step's σ."""
+    """μ (d,) of the decoder's (ELBO) head after one meta-episode the policy acts with draws at the step's σ."""
     env.unwrapped.set_task(task.params)
-    belief = RunningBelief(agent)
+    belief, head = RunningBelief(agent), agent.belief.head
+    state = head.init(1)  # the policy may read another head (belief.policy_encoder): step this one apart
     for _ in range(rollouts):
         obs, _ = env.reset()
         belief.start_rollout(obs, env)
-        done = False
+        z, done = agent.belief_input(obs, env_state(agent, env)), False
         while not done:
             action = agent.act(obs, step, eval_mode=True, context=belief.context, sample=True)
             obs, reward, terminated, truncated, _ = env.step(action)
             belief.observe(action, reward, obs, env)
-            done = terminated or truncated
-    return agent.belief.head.belief(belief.state)[0][0]
+            z_next = agent.belief_input(obs, env_state(agent, env))
+            state, _ = head.step(state, z, torch.as_tensor(action).unsqueeze(0), torch.full((1, 1), float(reward)),
+                                 z_next)
+            z, done = z_next, terminated or truncated
+    return head.belief(state)[0][0]
 
 
 def load_run(run_dir: Path, refuse: Callable[[Any], str | None], seed: int = 0) -> tuple[dict, Any, Any, Any]:

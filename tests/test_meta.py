@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from srl.belief import IMAGINERS, ImagineConfig, make_learner
+from srl.belief import IMAGINERS, BeliefHead, ImagineConfig, make_learner
 from srl.belief import REGISTRY as BELIEF_HEADS
 from srl.belief.imagine import ImaginaryTask, Imaginer
 from srl.belief.learner import BeliefLearner
@@ -268,9 +268,11 @@ def test_a_cut_window_gives_each_transition_the_target_of_its_whole_meta_episode
         assert target == pytest.approx(whole[j]), j
 
 
-def tiny_learner(name: str = "gru", decoder: bool = True, imagine: str = "none") -> BeliefLearner:
+def tiny_learner(name: str = "gru", decoder: bool = True, imagine: str = "none",
+                 policy_encoder: bool = False) -> BeliefLearner:
     torch.manual_seed(0)
-    cfg = {"name": name, "dim": 3, "hidden_dim": 16, "decoder": decoder, "decoder_hidden": 16}
+    cfg = {"name": name, "dim": 3, "hidden_dim": 16, "decoder": decoder, "decoder_hidden": 16,
+           "policy_encoder": policy_encoder}
     return make_learner(cfg, {"name": imagine}, latent_dim=4, action_dim=2, suite="gridworld")
 
 
@@ -285,20 +287,21 @@ def torch_batch(replay: ReplayBuffer, seed: int = 0, num_meta: int = 3, batch: i
 
 
 def online_beliefs(learner: BeliefLearner, truth: dict, metas: list[tuple[int, int, list[int]]],
-                   reward: float | None = None) -> dict:
+                   reward: float | None = None, head: BeliefHead | None = None) -> dict:
     """{(meta id, step): raw belief (1, 2d) before that transition}, stepped as while acting, for every step of
-    the meta-episodes fill() stored (and the one after the last); `reward` replaces the stored rewards."""
-    online = {}
+    the meta-episodes fill() stored (and the one after the last); `reward` replaces the stored rewards; `head`
+    (default the learner's ELBO head) is the head stepped."""
+    online, head = {}, head or learner.head
     for _, meta_id, lengths in metas:
-        state = learner.head.init(1)
+        state = head.init(1)
         for step in range(sum(lengths)):
-            online[(meta_id, step)] = torch.cat(learner.head.belief(state), -1)
+            online[(meta_id, step)] = torch.cat(head.belief(state), -1)
             stored, value = truth[(meta_id, step)]
             z = encode_stub(torch.tensor(frame(value))[None])
             z_next = encode_stub(torch.tensor(frame(value + 1))[None])
             r = torch.tensor([[stored if reward is None else reward]])
-            state, _ = learner.head.step(state, z, torch.full((1, 2), step / 100), r, z_next)
-        online[(meta_id, sum(lengths))] = torch.cat(learner.head.belief(state), -1)
+            state, _ = head.step(state, z, torch.full((1, 2), step / 100), r, z_next)
+        online[(meta_id, sum(lengths))] = torch.cat(head.belief(state), -1)
     return online
 
 
@@ -348,6 +351,64 @@ def test_context_gradient_reaches_the_head_only_without_a_decoder():
     ctx.context.sum().backward()
     assert rl2.head.rnn.gru.weight_hh_l0.grad.abs().sum() > 0  # the critic loss trains the head (RL²)
     assert not ctx.next_context.requires_grad
+
+
+def grad_norm(module: torch.nn.Module) -> float:
+    return sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
+
+
+@pytest.mark.parametrize("name", ["gru", "gmm"])
+def test_a_policy_encoder_is_the_head_the_policy_reads_and_the_critic_trains(name):
+    learner = tiny_learner(name, policy_encoder=True)
+    assert learner.policy_head.decoder is None and learner.head.decoder is not None
+    assert learner.context_dim == learner.policy_head.out_dim
+    replay = meta_replay()
+    metas = [(0, 0, [3, 4]), (1, 1, [5, 2]), (2, 2, [4, 4])]
+    truth = fill(replay, metas)
+    online = online_beliefs(learner, truth, metas, head=learner.policy_head)
+    elbo_head = online_beliefs(learner, truth, metas)
+    batch = torch_batch(replay)
+    ctx = learner.policy_context(batch, encode_stub)
+    for i in range(32):
+        key = (int(batch["meta_id"][i]), int(batch["meta_step"][i]))
+        torch.testing.assert_close(ctx.context[i].detach(), learner.norm(online[key])[0], rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(online[(0, 3)], elbo_head[(0, 3)])  # two heads, two beliefs
+    # The critic's gradient reaches the policy head only, the ELBO's the ELBO head (and decoder) only.
+    ctx.context.sum().backward(retain_graph=True)
+    assert grad_norm(learner.policy_head) > 0 and grad_norm(learner.head) == 0
+    learner.zero_grad()
+    ctx.loss.backward()
+    assert grad_norm(learner.head) > 0 and grad_norm(learner.head.decoder) > 0
+    assert "policy_belief_loss" in ctx.metrics and "belief_loss" in ctx.metrics
+    # The policy head's own regulariser joins the loss: gmm's KL to uniform and occupancy term (gru's KL weighs 0
+    # without a decoder, as in RL²).
+    assert (grad_norm(learner.policy_head) > 0) == (name == "gmm")
+    # Acting steps the policy head too: the belief the agent acts on is the one the update recomputes.
+    state, context = learner.reset(torch.device("cpu"))
+    torch.testing.assert_close(context, learner.norm(torch.cat(learner.policy_head.belief(state), -1)))
+    assert not torch.allclose(context, learner.norm(torch.cat(learner.head.belief(state), -1)))
+    z, z_next, action = torch.ones(1, 4), torch.full((1, 4), 0.5), torch.tensor([[0.3, -0.2]])
+    _, context = learner.observe(state, z, action, 1.0, z_next)
+    _, want = learner.policy_head.step(learner.policy_head.init(1), z, action, torch.ones(1, 1), z_next)
+    torch.testing.assert_close(context, learner.norm(torch.cat(want, -1)))
+
+
+def test_imaginary_rows_train_a_policy_encoder_but_not_the_elbo_head():
+    learner = tiny_learner("gru", policy_encoder=True)
+    learner.imaginer = ConstantImaginer(ImagineConfig(name="const", fraction=0.5), learner.head)
+    replay = meta_replay(nstep=3)
+    metas = [(0, 0, [3, 4]), (1, 1, [5, 2]), (2, 2, [4, 4]), (3, 3, [6])]
+    truth = fill(replay, metas)
+    relabelled = online_beliefs(learner, truth, metas, reward=1.0, head=learner.policy_head)
+    batch = torch_batch(replay, num_meta=4, batch=64)
+    ctx = learner.policy_context(batch, encode_stub)
+    imaginary = batch["meta_row"] < 2  # round(0.5 * 4) meta-episodes, the first of the (random) draw
+    assert 0 < imaginary.sum() < 64
+    for i in imaginary.nonzero().squeeze(1).tolist():
+        want = learner.norm(relabelled[(int(batch["meta_id"][i]), int(batch["prefix"][i]))])[0]
+        torch.testing.assert_close(ctx.context[i].detach(), want, rtol=1e-5, atol=1e-5)
+    ctx.context[imaginary].sum().backward()
+    assert grad_norm(learner.policy_head) > 0 and grad_norm(learner.head) == 0
 
 
 class ConstantTask(ImaginaryTask):
@@ -560,7 +621,8 @@ HEAD_RUNS = {name: [f"belief={name}"] for name, (_, head) in BELIEF_HEADS.items(
              "gmm-sdvt": ["belief=gmm", "belief.n_subtasks=4", "imagine=sdvt"],
              "drm-gru": ["agent=drm", "belief=gru", "agent.dormant_every=2"],
              "gru-ldm-state": ["belief=gru", "imagine=ldm", "imagine.collect=0.5", "belief.input=state"],
-             "gru-decode-state": ["belief=gru", "belief.state_coef=1"]}
+             "gru-decode-state": ["belief=gru", "belief.state_coef=1"],
+             "gru-ldm-policy": ["belief=gru", "belief.policy_encoder=true", "imagine=ldm", "imagine.collect=0.5"]}
 
 
 def test_every_registered_imaginer_has_a_training_run():
@@ -573,6 +635,7 @@ def test_each_head_trains_and_evaluates_per_rollout(tmp_path, head_run, name):
     heads, run_dir = HEAD_RUNS[name], head_run(name)
     header = (run_dir / "update.csv").read_text().splitlines()[0]
     assert "belief/belief_loss" in header
+    assert ("belief/policy_belief_loss" in header) == ("belief.policy_encoder=true" in heads)
     assert ("belief/state_rec" in header) == ("belief.state_coef=1" in heads)
     if "imagine=ldm" in heads or "imagine=sdvt" in heads:
         assert "belief/imaginary_reward" in header
@@ -669,6 +732,8 @@ def test_collection_in_imaginary_tasks_logs_flags_and_stores_decoder_rewards(tmp
     (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "imagine=ldm", "imagine.fraction=0"], "no imaginary data"),
     (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "meta.window=4", "meta.burn_in=2"], "meta.window"),
     (["meta.rollouts=2", "task=gridworld/5", "belief=gru", "belief.input=pixels"], "must be latent or state"),
+    (["meta.rollouts=2", "task=gridworld/5", "belief=set", "belief.policy_encoder=true"],
+     "belief.decoder=false has no ELBO: its head is critic-trained already"),
     (["meta.rollouts=2", "task=metaworld/ml1-reach", "belief=gru", "belief.input=state"],
      "task metaworld/ml1-reach has no low-dimensional state (suites with one: gridworld, dmc)"),
 ])

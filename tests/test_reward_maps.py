@@ -96,3 +96,17 @@ def test_probe_mixtures_reach_the_test_ring_with_coordinates_and_never_with_one_
     hybrid = probe.probe(probe.cell_states("onehot", 5), 5, steps=1500, mixtures=100, beta=1.0, kl=0.01, p_drop=0.7,
                          seed=0, decoder_states=probe.cell_states("coords", 5))
     assert hybrid["real_peak_on_goal"] >= 0.9 and hybrid["mixture_peak_rings"] != onehot["mixture_peak_rings"]
+
+
+def test_the_maps_read_the_decoders_head_when_the_policy_reads_its_own(head_run):
+    from srl.tasks import make_family
+
+    payload, cfg, env, agent = maps.load_run(head_run("gru-ldm-policy"), lambda c: None)
+    head = agent.belief.head
+    assert agent.belief.policy_head is not None
+    with torch.no_grad():
+        head.head.weight.zero_()  # the ELBO head's belief is now its bias, whatever the meta-episode
+    task = make_family(cfg.task.name, cfg.seed).tasks("train")[0]
+    mu = maps.final_belief(env, agent, task, cfg.meta.rollouts, payload["step"])
+    torch.testing.assert_close(mu, head.head.bias[:head.dim].detach())
+    env.close()

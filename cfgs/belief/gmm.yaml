@@ -20,3 +20,4 @@ gumbel_tau: 1.0
 cat_coef: 1.0         # KL(q(y|h) || uniform)
 occ_coef: 1.0         # occupancy sum_k c_k y_k, c_k = log K e^(k-K); 0 = SDVT-LW
 y_mean_momentum: 0.01
+policy_encoder: false  # true: the policy reads a second, critic-trained head (LDM's q_φp); needs decoder

@@ -14,3 +14,4 @@ state_coef: 0.0   # weight of the next-state reconstruction (VariBAD's decode_st
 n_prefixes: 16
 lr: 0.001
 input: latent      # or state: the env's low-dim state (gridworld, dmc) instead of z
+policy_encoder: false  # true: the policy reads a second, critic-trained head (LDM's q_φp); needs decoder

@@ -4,6 +4,7 @@ Adding a head or an imaginer = one file + one cfgs yaml + one entry (and its imp
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 from srl.belief.base import Belief, BeliefConfig, BeliefHead, Transitions, check_head
@@ -58,10 +59,17 @@ def make_imaginer(cfg: Any, head: BeliefHead | None) -> Imaginer | None:
 
 def make_learner(belief_cfg: Any, imagine_cfg: Any, latent_dim: int, action_dim: int,
                  suite: str) -> BeliefLearner | None:
-    """The agent's belief (None for belief=none): the head, its normaliser and the imaginer."""
+    """The agent's belief (None for belief=none): the head, its normaliser, the imaginer and, with
+    belief.policy_encoder, the critic-trained head the policy reads."""
     head = make_belief(belief_cfg, latent_dim, action_dim, suite)
+    if head is None:
+        return None
     imaginer = make_imaginer(imagine_cfg, head)
-    return BeliefLearner(head, imaginer) if head is not None else None
+    policy_head = None
+    if head.cfg.policy_encoder:
+        policy_cfg = replace(head.cfg, decoder=False, state_coef=0.0, policy_encoder=False)
+        policy_head = make_belief(policy_cfg, latent_dim, action_dim, suite)
+    return BeliefLearner(head, imaginer, policy_head)
 
 
 __all__ = ["IMAGINERS", "REGISTRY", "Belief", "BeliefConfig", "BeliefHead", "BeliefLearner", "GMMConfig", "GRUConfig",

@@ -39,6 +39,9 @@ class BeliefConfig:
     # What the head and decoder read of each step: `latent`, the agent's z; `state`, the env's low-dimensional
     # state (srl.envs.STATE_SUITES), as LDM's gridworld gives its decoder the grid position. The policy reads pixels.
     input: str = "latent"
+    # LDM's separate policy encoder q_φp: a second head of this kind without a decoder, trained by the critic on real
+    # and imaginary meta-episodes; the policy reads its belief instead of the ELBO head's detached one. Needs decoder.
+    policy_encoder: bool = False
 
     def __post_init__(self) -> None:
         for key in ("dim", "hidden_dim", "decoder_hidden", "n_prefixes"):
@@ -50,6 +53,10 @@ class BeliefConfig:
             raise ValueError(f"belief.state_coef={self.state_coef} weights a term of the ELBO, which belief.decoder="
                              f"false turns off (the critic trains the head): set belief.decoder=true, or "
                              f"belief.state_coef=0")
+        if self.policy_encoder and not self.decoder:
+            raise ValueError("belief.policy_encoder=true adds a critic-trained head beside the ELBO's, but "
+                             "belief.decoder=false has no ELBO: its head is critic-trained already. Set "
+                             "belief.decoder=true, or belief.policy_encoder=false")
         check_value(self.lr > 0, "belief.lr", self.lr, "positive")
         check_value(self.input in ("latent", "state"), "belief.input", self.input, "latent or state")
 

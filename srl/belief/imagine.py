@@ -1,8 +1,8 @@
 """Imaginary tasks (config group `imagine`): decoder rewards r̂ that relabel real transitions (LDM, SDVT) or,
 for a share of the collection meta-episodes, pay the agent while it acts (LDM's mixture workers).
 
-The caller guarantees imaginary data trains the policy only, never the belief head or the decoder: everything
-here runs without grad, and the decoder's input dropout stays on while generating (LDM).
+The caller guarantees imaginary data trains the policy only (a policy encoder included), never the ELBO head or
+the decoder: everything here runs without grad, and the decoder's input dropout stays on while generating (LDM).
 """
 from __future__ import annotations
 

@@ -2,13 +2,17 @@
 imaginary relabelling, and the running belief while acting.
 
 The policy sees the running-normalised (μ_b, logvar_b) next to its trunk features (the context). With a decoder
-the context is detached and the ELBO trains the head; without one the critic loss does (RL², PEARL).
-Imaginary rows (a share of the meta-episodes of each batch) get decoder rewards and the belief the head infers
-from them; they reach the critic and actor only, never the head or the decoder. So do meta-episodes collected in
-an imaginary task (task id IMAGINARY_TASK, imagine.collect): the policy learns from them, the ELBO skips them.
+the context is detached and the ELBO trains the head; without one the critic loss does (RL², PEARL). With
+belief.policy_encoder the policy reads a second, critic-trained head instead (LDM's policy encoder q_φp beside
+its VAE q_φv); the ELBO head then serves only to make imaginary tasks.
+Imaginary rows (a share of the meta-episodes of each batch) get decoder rewards and the belief the policy's head
+infers from them; they reach the critic, the actor and a policy head, never the ELBO head or the decoder. So do
+meta-episodes collected in an imaginary task (task id IMAGINARY_TASK, imagine.collect): the policy learns from
+them, the ELBO skips them.
 """
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable
 
@@ -43,35 +47,41 @@ def _rows(x: Tensor, row: Tensor, index: Tensor) -> Tensor:
 
 
 class BeliefLearner(nn.Module):
-    """A belief head, its running normaliser and optionally an imaginer."""
+    """A belief head, its running normaliser, optionally an imaginer and a critic-trained head for the policy."""
 
-    def __init__(self, head: BeliefHead, imaginer: Imaginer | None) -> None:
+    def __init__(self, head: BeliefHead, imaginer: Imaginer | None, policy_head: BeliefHead | None = None) -> None:
         super().__init__()
         self.head = head
-        self.norm = RunningNorm(head.out_dim)
+        self.policy_head = policy_head
+        self.norm = RunningNorm(self.acting.out_dim)
         self.imaginer = imaginer
 
     @property
+    def acting(self) -> BeliefHead:
+        """The head whose belief the policy reads."""
+        return self.policy_head if self.policy_head is not None else self.head
+
+    @property
     def context_dim(self) -> int:
-        return self.head.out_dim
+        return self.acting.out_dim
 
     # ---------------------------------------------------------------- acting
     @torch.no_grad()
     def reset(self, device: torch.device) -> tuple[HeadState, Tensor]:
         """A fresh meta-episode: (state, context (1, out_dim) of the prior)."""
-        state = self.head.init(1, device)
-        return state, self._context(self.head.belief(state))
+        state = self.acting.init(1, device)
+        return state, self._context(self.acting.belief(state))
 
     @torch.no_grad()
     def observe(self, state: HeadState, z: Tensor, action: Tensor, reward: float,
                 z_next: Tensor) -> tuple[HeadState, Tensor]:
         """One real transition (z (1, D), action (1, A)) -> (state, context (1, out_dim))."""
         reward_t = torch.full((1, 1), float(reward), device=z.device)
-        state, belief = self.head.step(state, z, action, reward_t, z_next)
+        state, belief = self.acting.step(state, z, action, reward_t, z_next)
         return state, self._context(belief)
 
     def _context(self, belief: tuple[Tensor, Tensor]) -> Tensor:
-        return self.norm(self.head.policy_input(belief))
+        return self.norm(self.acting.policy_input(belief))
 
     # ---------------------------------------------------------------- training
     def policy_context(self, batch: dict[str, Tensor], encode: Callable[[Tensor], Tensor]) -> PolicyContext:
@@ -80,7 +90,8 @@ class BeliefLearner(nn.Module):
         num_meta = mask.shape[0]
         row = batch["meta_row"].long()
         states = self.head.states(seq, mask)  # one pass for the policy's beliefs and the ELBO
-        beliefs = self.head.policy_input(self.head.belief(states))  # (M, W+1, 2d)
+        acting = states if self.policy_head is None else self.policy_head.states(seq, mask)
+        beliefs = self.acting.policy_input(self.acting.belief(acting))  # (M, W+1, 2d)
         valid = torch.arange(mask.shape[1] + 1, device=mask.device) <= mask.sum(1, keepdim=True)  # (M, W+1)
         self.norm.update(beliefs[valid])
         contexts = self.norm(beliefs)
@@ -88,9 +99,13 @@ class BeliefLearner(nn.Module):
         context, next_context = _rows(contexts, row, prefix), _rows(contexts, row, next_prefix).detach()
         reward = batch["reward"]
         loss, metrics = self._head_loss(seq, mask, states, batch["meta_task"] != IMAGINARY_TASK)
+        if self.policy_head is not None:
+            # Its regulariser on every meta-episode, imaginary ones too: the policy (q_φp with it) learns from all.
+            policy_loss, policy_metrics = self.policy_head.loss(seq, mask, acting)
+            loss = loss + policy_loss
+            metrics.update({f"policy_{k}": v for k, v in policy_metrics.items()})
         if self.imaginer is not None:
-            with torch.no_grad():
-                imagined = self._imagine(seq, mask, batch["meta_task"]) if self.imaginer.cfg.fraction else None
+            imagined = self._imagine(seq, mask, batch["meta_task"]) if self.imaginer.cfg.fraction else None
             # Zeros when nothing is relabelled: their per-episode means in update.csv average over every update.
             metrics["imaginary_rows"] = metrics["imaginary_reward"] = torch.zeros(())
             metrics["imaginary_collected"] = (batch["meta_task"] == IMAGINARY_TASK).float().mean()
@@ -133,7 +148,8 @@ class BeliefLearner(nn.Module):
         return self.head.loss(sub, mask[rows], picked)
 
     def _imagine(self, seq: Transitions, mask: Tensor, task: Tensor) -> tuple[Tensor, Tensor, Tensor] | None:
-        """Relabel a `fraction` of the real meta-episodes: (indices (R,), rewards (R, W), contexts (R, W+1, 2d))."""
+        """Relabel a `fraction` of the real meta-episodes: (indices (R,), rewards (R, W), contexts (R, W+1, 2d)); the
+        contexts carry grad into a policy head only."""
         real = (task != IMAGINARY_TASK).nonzero().squeeze(1)  # the batch's meta-episodes are in random order already
         count = max(1, round(self.imaginer.cfg.fraction * len(real)))
         metas = real[:count]
@@ -151,9 +167,11 @@ class BeliefLearner(nn.Module):
             sources = seq.map(lambda x: x[src])
             sources_mask = mask[src]
         sub = seq.map(lambda x: x[metas])
-        reward = self.imaginer(sub, mask[metas], sources, sources_mask)  # (R, W, 1)
+        with torch.no_grad():  # imaginary rewards never train the decoder
+            reward = self.imaginer(sub, mask[metas], sources, sources_mask)  # (R, W, 1)
         relabelled = Transitions(sub.z, sub.action, reward, sub.z_next)
-        contexts = self.norm(self.head.policy_input(self.head(relabelled, mask[metas])))
+        with torch.no_grad() if self.policy_head is None else contextlib.nullcontext():
+            contexts = self.norm(self.acting.policy_input(self.acting(relabelled, mask[metas])))
         return metas, reward.squeeze(-1), contexts
 
     @torch.no_grad()
