@@ -78,6 +78,10 @@ def test_script_reports_a_trained_run_and_refuses_one_without_a_decoder_or_check
     assert result.returncode == 0, result.stderr[-2000:]
     summary = json.loads(result.stdout)
     assert summary["decoder_state"] == "coords" and summary["size"] == 5
+    result = run(script, "--decoder-input", "next", "--dim", "3", "--steps", "20", "--mixtures", "10", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    summary = json.loads(result.stdout)
+    assert summary["decoder_input"] == "next" and summary["dim"] == 3
     result = run(script, "--state", "pixels", cwd=tmp_path)
     assert result.returncode != 0 and "unknown state 'pixels': expected coords, onehot or a run directory" \
         in result.stderr
@@ -110,3 +114,16 @@ def test_the_maps_read_the_decoders_head_when_the_policy_reads_its_own(head_run)
     mu = maps.final_belief(env, agent, task, cfg.meta.rollouts, payload["step"])
     torch.testing.assert_close(mu, head.head.bias[:head.dim].detach())
     env.close()
+
+
+def test_probe_next_state_decoder_reads_the_next_state_alone():
+    # LDM's gridworld decoder r̂(b, s'): what z_t and a_t hold must not move it; s' and b must.
+    torch.manual_seed(0)
+    inner = RewardDecoder(5, 2, 2, 16, p_drop=0.0)
+    decoder = probe.NextStateOnly(inner)
+    b, z, a, z_next = (torch.randn(4, k) for k in (5, 2, 2, 2))
+    out = decoder(b, z, a, z_next, dropout=False)
+    assert torch.equal(out, decoder(b, torch.randn(4, 2), torch.randn(4, 2), z_next, dropout=False))
+    assert torch.equal(out, inner(b, torch.zeros(4, 2), torch.zeros(4, 2), z_next, dropout=False))
+    assert not torch.allclose(out, decoder(b, z, a, torch.randn(4, 2), dropout=False))
+    assert not torch.allclose(out, decoder(torch.randn(4, 5), z, a, z_next, dropout=False))
