@@ -76,29 +76,34 @@ def load_checkpoint(path: Path) -> dict:
     return payload
 
 
-def rng_state() -> dict:
-    """Python, numpy and torch (CPU, and CUDA once used) RNG states as tensors and lists (no pickled objects)."""
+def rng_state(device: torch.device) -> dict:
+    """Python, numpy and torch CPU RNG states, and on a CUDA device its generator's, as tensors and lists (no pickled
+    objects)."""
     py_version, py_state, py_gauss = random.getstate()
     _, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
-    # A GPU run draws its action noise and augmentation shifts from the CUDA generators. Only once CUDA is in use:
-    # reading them would otherwise create a context on every GPU of the machine.
-    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else []
+    # A GPU run draws its action noise and augmentation shifts from its device's generator. That one alone: the list
+    # of every visible GPU's would be restored by position, onto another GPU (or none) after a move.
+    cuda = torch.cuda.get_rng_state(device) if device.type == "cuda" else None
     return {"python": [py_version, list(py_state), py_gauss],
             "numpy": {"keys": torch.from_numpy(np_keys.astype(np.int64)), "pos": int(np_pos),
                       "has_gauss": int(np_has_gauss), "gauss": float(np_gauss)},
             "torch": torch.get_rng_state(), "cuda": cuda}
 
 
-def set_rng_state(state: dict) -> None:
+def set_rng_state(state: dict, device: torch.device) -> None:
+    """Restore rng_state(); a saved CUDA generator goes to `device`, the one the run goes on with, if it is CUDA."""
     py_version, py_state, py_gauss = state["python"]
     random.setstate((py_version, tuple(py_state), py_gauss))
     np_state = state["numpy"]
     np.random.set_state(("MT19937", np_state["keys"].numpy().astype(np.uint32), np_state["pos"],
                          np_state["has_gauss"], np_state["gauss"]))
     torch.set_rng_state(state["torch"])
-    cuda = state.get("cuda", [])  # none in checkpoints of CPU runs and of versions before it was saved
-    if cuda and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
-        torch.cuda.set_rng_state_all(cuda)
+    cuda = state.get("cuda")  # None (or [] from older versions) for CPU runs
+    if isinstance(cuda, list):  # older versions saved every visible GPU's: take the one at this device's index
+        index = device.index or 0
+        cuda = cuda[index] if device.type == "cuda" and index < len(cuda) else None
+    if cuda is not None and device.type == "cuda":
+        torch.cuda.set_rng_state(cuda, device)
 
 
 PAYLOAD_KEYS = ("agent", "step", "episode", "frame", "elapsed", "rng", "config", "obs_shape", "action_dim", "task")

@@ -213,7 +213,7 @@ class Trainer:
         self.step, self.episode = payload["step"], payload["episode"]
         self.env_faults = int(payload.get("env_faults", 0))  # faults.csv numbering continues across resumes
         self.elapsed = payload["elapsed"]
-        set_rng_state(payload["rng"])
+        set_rng_state(payload["rng"], self.agent.device)
         self.meta_episode = int(payload.get("meta_episode", 0))
         # A checkpoint from before it was saved resumes as it did: no evaluation pending (past step 0).
         self.last_eval_step = int(payload.get("last_eval_step", self.step if self.step else -1))
@@ -242,7 +242,7 @@ class Trainer:
     def save(self) -> None:
         payload = {"agent": self.agent.state_dict(), "step": self.step, "episode": self.episode,
                    "frame": self.frame, "elapsed": self._total_time(),
-                   "rng": rng_state(), "config": self.config_yaml, "task": self.cfg.task.name,
+                   "rng": rng_state(self.agent.device), "config": self.config_yaml, "task": self.cfg.task.name,
                    "obs_shape": list(self.obs_shape), "action_dim": self.action_dim, "env_faults": self.env_faults,
                    "meta_episode": self.meta_episode, "replay_next_index": self.replay.next_index,
                    "last_eval_step": self.last_eval_step}

@@ -15,7 +15,8 @@ from srl.checkpoint import CheckpointError, check_compatible, load_checkpoint, r
 
 def test_round_trip_plain_data(tmp_path):
     path = tmp_path / "ckpt.pt"
-    save_checkpoint(path, {"weights": {"w": torch.ones(3)}, "step": 7, "config": "a: 1\n", "rng": rng_state()})
+    save_checkpoint(path, {"weights": {"w": torch.ones(3)}, "step": 7, "config": "a: 1\n",
+                           "rng": rng_state(torch.device("cpu"))})
     payload = load_checkpoint(path)
     assert payload["step"] == 7 and torch.equal(payload["weights"]["w"], torch.ones(3))
     assert not (tmp_path / ".ckpt.pt.tmp").exists()
@@ -25,13 +26,37 @@ def test_rng_states_restore_all_generators(tmp_path):
     random.seed(3), np.random.seed(3), torch.manual_seed(3)
     random.gauss(), np.random.randn()  # each leaves a cached second normal draw, which is state too
     path = tmp_path / "rng.pt"
-    save_checkpoint(path, {"rng": rng_state()})
+    save_checkpoint(path, {"rng": rng_state(torch.device("cpu"))})
     expected = (random.random(), random.gauss(), np.random.rand(), np.random.randn(), torch.rand(1).item())
     random.seed(0), np.random.seed(0), torch.manual_seed(0)
     random.gauss(), np.random.randn()
-    set_rng_state(load_checkpoint(path)["rng"])
+    set_rng_state(load_checkpoint(path)["rng"], torch.device("cpu"))
     assert (random.random(), random.gauss(), np.random.rand(), np.random.randn(), torch.rand(1).item()) == expected
 
+
+
+def test_a_cuda_generator_is_saved_from_the_runs_device_and_restored_onto_the_one_it_goes_on_with(monkeypatch):
+    # Stand-ins for torch.cuda's per-device generator calls (no GPU here): what each was asked, and of which device.
+    calls = []
+    monkeypatch.setattr(torch.cuda, "get_rng_state", lambda device: calls.append(("get", device)) or torch.ones(4))
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda state, device: calls.append(("set", state, device)))
+    state = rng_state(torch.device("cuda", 1))
+    assert calls == [("get", torch.device("cuda", 1))] and torch.equal(state["cuda"], torch.ones(4))
+    calls.clear()
+    set_rng_state(state, torch.device("cuda", 0))  # moved from GPU 1 to GPU 0: the state follows the run
+    assert len(calls) == 1 and calls[0][2] == torch.device("cuda", 0) and torch.equal(calls[0][1], torch.ones(4))
+    calls.clear()
+    set_rng_state(state, torch.device("cpu"))  # a GPU run resumed on the CPU: its CUDA state has nowhere to go
+    cpu_state = rng_state(torch.device("cpu"))
+    assert calls == [] and cpu_state["cuda"] is None
+    # Older versions saved one state per visible GPU: the one at the device's index, none past the list's end.
+    old = {**cpu_state, "cuda": [torch.zeros(4), torch.full((4,), 2.0)]}
+    set_rng_state(old, torch.device("cuda", 1))
+    assert calls[0][2] == torch.device("cuda", 1) and torch.equal(calls[0][1], torch.full((4,), 2.0))
+    calls.clear()
+    set_rng_state(old, torch.device("cuda", 3))
+    set_rng_state({**cpu_state, "cuda": []}, torch.device("cuda"))  # a CPU run's checkpoint of an older version
+    assert calls == []
 
 def test_truncated_checkpoint_is_refused(tmp_path):
     path = tmp_path / "ckpt.pt"
@@ -59,8 +84,8 @@ def test_a_plain_data_file_lacking_what_a_resume_reads_is_named_not_a_key_error(
     from srl.checkpoint import check_payload
 
     # What Trainer.save writes and Trainer._resume or eval.py read without a default.
-    payload = {"agent": {}, "step": 1, "episode": 1, "frame": 2, "elapsed": 0.5, "rng": rng_state(), "config": "",
-               "task": "gridworld/5", "obs_shape": [3, 8, 8], "action_dim": 2}
+    payload = {"agent": {}, "step": 1, "episode": 1, "frame": 2, "elapsed": 0.5, "rng": rng_state(torch.device("cpu")),
+               "config": "", "task": "gridworld/5", "obs_shape": [3, 8, 8], "action_dim": 2}
     check_payload(payload, tmp_path / "checkpoint.pt")
     del payload[key]
     with pytest.raises(CheckpointError, match=f"checkpoint.pt lacks {key}: it was not written by srl"):

@@ -114,10 +114,10 @@ def test_checkpoint_rng_state_resumes_the_cuda_generators(tmp_path):
     from srl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 
     torch.randn(1, device="cuda")  # CUDA in use, as in a GPU run
-    save_checkpoint(tmp_path / "c.pt", {"rng": rng_state()})
+    save_checkpoint(tmp_path / "c.pt", {"rng": rng_state(torch.device("cuda"))})
     drawn = torch.randn(8, device="cuda")
     torch.cuda.manual_seed_all(123)  # a resumed process starts from its seed
     state = load_checkpoint(tmp_path / "c.pt")["rng"]
-    assert len(state["cuda"]) == torch.cuda.device_count()
-    set_rng_state(state)
+    assert isinstance(state["cuda"], torch.Tensor)
+    set_rng_state(state, torch.device("cuda"))
     torch.testing.assert_close(torch.randn(8, device="cuda"), drawn)
