@@ -208,9 +208,10 @@ def sequences(batch: dict[str, Tensor], encode: Callable[[Tensor], Tensor]) -> t
 def distinct_tasks(task: Tensor, n: int) -> Tensor | None:
     """Indices of n real meta-episodes with pairwise different task ids, drawn at random; None if there are fewer."""
     order = torch.randperm(len(task), device=task.device)
+    ids = task.tolist()  # one device sync, not one per element
     picked, seen = [], set()
     for i in order.tolist():
-        t = int(task[i])
+        t = ids[i]
         if t != IMAGINARY_TASK and t not in seen:
             seen.add(t)
             picked.append(i)
