@@ -81,8 +81,7 @@ class EmaTarget(nn.Module):
     @torch.no_grad()
     def update(self) -> None:
         # The encoder and trunk hold no buffers (no batch norm), so the parameters are the whole state.
-        for target, source in zip(self.net.parameters(), self.online.parameters()):
-            target.lerp_(source, self.tau)
+        torch._foreach_lerp_(list(self.net.parameters()), list(self.online.parameters()), self.tau)
 
 
 def check_loss(loss: AuxLoss, obs_shape: tuple[int, ...], action_dim: int, online: nn.Module,
