@@ -33,3 +33,6 @@ hydra:
       $CONFIG
   run:
     dir: .  # eval.json and videos go beside the checkpoint
+  sweep:  # eval.py -m: Hydra's multirun.yaml goes to the temp dir, not a multirun/ folder where eval.py was run
+    dir: ${oc.env:TMPDIR,/tmp}/srl-eval-multirun/${now:%Y.%m.%d}_${now:%H%M%S}
+    subdir: ${hydra.job.num}

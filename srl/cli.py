@@ -124,9 +124,10 @@ def _task_choices(args: list[str]) -> list[str]:
     return names
 
 
-def fail(message: str, code: int = 2) -> NoReturn:
-    """Print `error: message` (one paragraph naming the problem and the fix) and exit with `code`."""
-    print(f"error: {message}", file=sys.stderr)
+def fail(message: str, code: int = 2, prefix: str = "error: ") -> NoReturn:
+    """Print `error: message` (one paragraph naming the problem and the fix) and exit with `code`; a stop the user
+    asked for has no prefix."""
+    print(f"{prefix}{message}", file=sys.stderr)
     raise SystemExit(code)
 
 
@@ -304,15 +305,15 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
         fail(str(e), code=2)
     except Stopped as e:
         fail(f"stopped by {e} at frame {trainer.frame}, after saving {run_dir / 'checkpoint.pt'} there (the "
-             f"unfinished episode is dropped): continue with resume={run_dir}.", code=128 + e.signum)
+             f"unfinished episode is dropped): continue with resume={run_dir}.", code=128 + e.signum, prefix="")
     except KeyboardInterrupt:
         done = f"at frame {trainer.frame}" if trainer is not None else "before training started"
         if not any((run_dir / name).exists() for name in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
             again = f" (or resume={run_dir})" if (run_dir / "config.yaml").exists() else ""
             fail(f"interrupted {done}, before the first checkpoint: rerun the command{again} to start again.",
-                 code=130)
+                 code=130, prefix="")
         fail(f"interrupted {done}. The last checkpoint in {run_dir} is intact: continue with resume={run_dir}.",
-             code=130)
+             code=130, prefix="")
     except (NonFiniteError, EnvironmentFault) as e:
         fail(str(e), code=1)
     except OSError as e:

@@ -295,6 +295,7 @@ class Trainer:
             tqdm.write(f"run {self.run_dir} is already complete ({self.frame} frames); nothing to do.")
             self.close()
             return
+        tqdm.write(f"run {self.run_dir}: frame {self.frame} of {total_frames}")
         if total_frames <= cfg.agent.num_seed_frames:
             tqdm.write(f"warning: num_train_frames={total_frames} is within agent.num_seed_frames="
                        f"{cfg.agent.num_seed_frames}, so no update will run; lower agent.num_seed_frames to train.")
@@ -351,6 +352,8 @@ class Trainer:
             if cfg.num_eval_episodes > 0 and self.step != self.last_eval_step:
                 self.evaluate()
             self.save()
+            tqdm.write(f"done: {self.frame} frames in {self.run_dir}; evaluate it with python eval.py "
+                       f"checkpoint={self.run_dir / CHECKPOINT}")
         finally:
             stop.release()
             bar.close()

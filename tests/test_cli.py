@@ -45,7 +45,15 @@ def trained_run(tmp_path_factory) -> Path:
     result = run("train.py", *TINY, "aux=srl", "num_train_frames=300", "eval_every_frames=150",
                  "checkpoint_every_frames=100", "log_every_updates=1", f"hydra.run.dir={run_dir}")
     assert result.returncode == 0, result.stderr[-3000:]
+    (run_dir.parent / "stdout.txt").write_text(result.stdout)
     return run_dir
+
+
+def test_train_says_where_it_writes_and_how_to_evaluate_it(trained_run):
+    lines = (trained_run.parent / "stdout.txt").read_text().splitlines()
+    assert lines[0] == f"run {trained_run}: frame 0 of 300"
+    assert lines[-1] == f"done: 300 frames in {trained_run}; evaluate it with python eval.py " \
+                        f"checkpoint={trained_run / 'checkpoint.pt'}"
 
 
 def test_train_writes_logs_checkpoint_video_and_replay(trained_run):
@@ -63,6 +71,20 @@ def test_train_writes_logs_checkpoint_video_and_replay(trained_run):
     assert list((trained_run / "videos").glob("*.mp4"))
     assert len(list((trained_run / "replay").glob("*.npz"))) == len(train_rows)
     assert list((trained_run / "tb").iterdir())
+
+
+def test_eval_multirun_writes_each_summary_where_out_says_and_nothing_where_it_ran(trained_run, tmp_path):
+    work, tmp = tmp_path / "work", tmp_path / "tmp"
+    work.mkdir(), tmp.mkdir()
+    result = subprocess.run([sys.executable, str(ROOT / "eval.py"), "-m", f"checkpoint={trained_run / 'checkpoint.pt'}",
+                             "policy=mean,sample", "episodes=1", f"out={tmp_path}/eval_${{policy}}.json"],
+                            capture_output=True, text=True, timeout=300, cwd=work,
+                            env={**os.environ, "TMPDIR": str(tmp)})
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert [json.loads((tmp_path / f"eval_{p}.json").read_text())["policy"] for p in ("mean", "sample")] == \
+        ["mean", "sample"]
+    assert list(work.iterdir()) == []  # no multirun/ folder beside the user
+    assert len(list(tmp.glob("srl-eval-multirun/*/multirun.yaml"))) == 1
 
 
 def test_eval_prints_and_writes_summary(trained_run, tmp_path):
@@ -146,6 +168,7 @@ def test_sigterm_saves_a_checkpoint_at_the_current_step_then_resume_finishes(tmp
     err = proc.communicate(timeout=120)[1]
     assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
     assert "stopped by SIGTERM" in err and f"continue with resume={run_dir}" in err, err[-3000:]
+    assert "error:" not in err  # a stop asked for is not a failure
     import torch
 
     saved = torch.load(run_dir / "checkpoint.pt", weights_only=True)

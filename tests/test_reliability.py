@@ -431,6 +431,7 @@ def test_ctrl_c_names_the_checkpoint_to_resume_from(tmp_path, monkeypatch, capsy
         cli.train(composed(), tmp_path / "r")
     err = capsys.readouterr().err
     assert exit_info.value.code == 130 and f"intact: continue with resume={tmp_path / 'r'}" in err, err
+    assert err.startswith("interrupted at frame"), err  # a stop asked for, not an error
 
 
 def test_a_signal_saves_the_current_step_then_reaches_the_earlier_handler(tmp_path, monkeypatch):
