@@ -237,6 +237,13 @@ def _remove_empty(run_dir: Path) -> None:
         parent.rmdir()
 
 
+def _is_multirun() -> bool:
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+
+
 def lock_run_dir(run_dir: Path) -> int:
     """Hold an exclusive lock on the run directory for this process: a second trainer there (a double launch, a
     requeue while the job still runs) would interleave its logs, replay and checkpoints with this one's."""
@@ -276,7 +283,7 @@ def train(cfg: DictConfig, run_dir: Path) -> None:
         if not existed:
             atomic_write_text(run_dir / "config.yaml", text)
         try:
-            trainer = Trainer(config, run_dir, text)
+            trainer = Trainer(config, run_dir, text, tag=f"[{run_dir.name}] " if _is_multirun() else "")
         except BaseException as e:
             if not existed:  # a rerun with the fix must not meet a config.yaml that nothing ran under
                 (run_dir / "config.yaml").unlink(missing_ok=True)

@@ -99,8 +99,9 @@ class Episode:
 class Trainer:
     """Runs one training job in `run_dir`, resuming from its checkpoint when one is there."""
 
-    def __init__(self, cfg: TrainConfig, run_dir: Path, config_yaml: str) -> None:
-        self.cfg, self.run_dir, self.config_yaml = cfg, run_dir, config_yaml
+    def __init__(self, cfg: TrainConfig, run_dir: Path, config_yaml: str, tag: str = "") -> None:
+        """`tag` starts each console line: a sweep job's run folder, so that parallel jobs' lines can be told apart."""
+        self.cfg, self.run_dir, self.config_yaml, self.tag = cfg, run_dir, config_yaml, tag
         keep_freed_memory()  # ~25-35% of an update's time on CPU is page faults otherwise (srl.agent)
         random.seed(cfg.seed)
         np.random.seed(cfg.seed)
@@ -236,7 +237,7 @@ class Trainer:
             print("warning: this run has replay.save=false, so its replay was not stored and updates go on from an "
                   "empty buffer, which changes the experiment (replay.save=true keeps it for a resume).",
                   file=sys.stderr)
-        tqdm.write(f"resumed from {payload['path']} at frame {self.frame} (episode {self.episode}, "
+        self._say(f"resumed from {payload['path']} at frame {self.frame} (episode {self.episode}, "
                    f"{len(self.replay)} transitions in the replay)")
 
     def save(self) -> None:
@@ -275,9 +276,14 @@ class Trainer:
         if self.family is not None:
             row.update(meta_eval_columns(summary, self.cfg.meta.rollouts))
         self.logger.log("eval", row)
-        tqdm.write(f"| eval  | F: {self.frame:>8} | S: {self.step:>7} | E: {self.episode:>5} "
+        self._say(f"| eval  | F: {self.frame:>8} | S: {self.step:>7} | E: {self.episode:>5} "
                    f"| R: {summary['episode_reward']:8.2f}" +
                    (f" | SR: {summary['success_rate']:.2f}" if "success_rate" in summary else ""))
+
+    def _say(self, line: str) -> None:
+        # One write per line: parallel sweep jobs share the console, and a separate newline could land after another
+        # job's text.
+        tqdm.write(f"{self.tag}{line}\n", end="")
 
     def _total_time(self) -> float:
         return self.elapsed + time.time() - self.start_time
@@ -292,12 +298,12 @@ class Trainer:
         ckpt_every = cfg.checkpoint_every_steps
         self.start_time = time.time()
         if self.frame >= total_frames:
-            tqdm.write(f"run {self.run_dir} is already complete ({self.frame} frames); nothing to do.")
+            self._say(f"run {self.run_dir} is already complete ({self.frame} frames); nothing to do.")
             self.close()
             return
-        tqdm.write(f"run {self.run_dir}: frame {self.frame} of {total_frames}")
+        self._say(f"run {self.run_dir}: frame {self.frame} of {total_frames}")
         if total_frames <= cfg.agent.num_seed_frames:
-            tqdm.write(f"warning: num_train_frames={total_frames} is within agent.num_seed_frames="
+            self._say(f"warning: num_train_frames={total_frames} is within agent.num_seed_frames="
                        f"{cfg.agent.num_seed_frames}, so no update will run; lower agent.num_seed_frames to train.")
         if self.step == 0 and self.last_eval_step < 0 and cfg.num_eval_episodes > 0:
             self.evaluate()
@@ -306,9 +312,10 @@ class Trainer:
         next_eval = (max(self.last_eval_step, 0) // eval_every + 1) * eval_every
         next_ckpt = (self.step // ckpt_every + 1) * ckpt_every
         pending: dict[str, list[float]] = defaultdict(list)  # update metrics since the last episode's end
-        # disable=None: the bar only on a terminal; a redirected stderr (Slurm logs) would fill with its redraws.
+        # disable=None: the bar only on a terminal; a redirected stderr (Slurm logs) would fill with its redraws. None
+        # in a sweep job (tagged), whose bar would redraw over its neighbours' on the shared terminal.
         bar = tqdm(total=total_frames, initial=self.frame, unit="frame", dynamic_ncols=True, smoothing=0.05,
-                   disable=None)
+                   disable=True if self.tag else None)
         obs = self._begin_episode(seed=cfg.seed + self.episode)
         episode = Episode()
         stop = StopSignals()
@@ -352,7 +359,7 @@ class Trainer:
             if cfg.num_eval_episodes > 0 and self.step != self.last_eval_step:
                 self.evaluate()
             self.save()
-            tqdm.write(f"done: {self.frame} frames in {self.run_dir}; evaluate it with python eval.py "
+            self._say(f"done: {self.frame} frames in {self.run_dir}; evaluate it with python eval.py "
                        f"checkpoint={self.run_dir / CHECKPOINT}")
         finally:
             stop.release()
@@ -394,7 +401,7 @@ class Trainer:
             self.logger.log("update", {"frame": self.frame, "step": self.step,
                                        **{k: float(np.mean(v)) for k, v in pending.items()}})
             pending.clear()
-        tqdm.write(f"| train | F: {self.frame:>8} | S: {self.step:>7} | E: {self.episode:>5} "
+        self._say(f"| train | F: {self.frame:>8} | S: {self.step:>7} | E: {self.episode:>5} "
                    f"| R: {episode.reward:8.2f} | FPS: {fps:6.1f} | buffer: {len(self.replay)}")
 
     def _recover_env(self, error: Exception) -> np.ndarray:

@@ -41,10 +41,14 @@ def run_names(sweep: Path) -> list[str]:
 
 def test_joblib_sweep_runs_in_parallel_and_compares(tmp_path):
     sweep = tmp_path / "sweep"
-    train("-m", "aux=none,srl", "seed=1", "task=gridworld/5", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
-          *TINY, f"hydra.sweep.dir={sweep}")
+    proc = train("-m", "aux=none,srl", "seed=1", "task=gridworld/5", "hydra/launcher=joblib",
+                 "hydra.launcher.n_jobs=2", *TINY, f"hydra.sweep.dir={sweep}")
     # One directory per job under the sweep: task, agent, aux and seed, then a digest of the job's overrides.
     assert run_names(sweep) == ["gridworld-5_drqv2_none_s1", "gridworld-5_drqv2_srl_s1"]
+    # The two jobs share the console: every line whole and starting with its job's run folder.
+    lines = proc.stdout.splitlines()
+    assert {line.split("]")[0][1:] for line in lines} == set(run_dirs(sweep)), proc.stdout
+    assert sum("] | eval  | F:        0 | S:       0 | E:     0 | R: " in line for line in lines) == 2, proc.stdout
     for name in run_dirs(sweep):
         assert {"config.yaml", "checkpoint.pt", "eval.csv", "train.csv"} <= {p.name for p in (sweep / name).iterdir()}
 
