@@ -194,6 +194,19 @@ def test_dmc_bounds_follow_the_episode_length(tmp_path):
         scores_of([tmp_path])
 
 
+def test_a_sparse_gridworld_is_scored_on_its_own_0_to_1_return_and_varibad_mode_by_min_max(tmp_path):
+    for mode, root in (("sparse", tmp_path / "sparse"), ("varibad", tmp_path / "varibad")):
+        for method, final_return in (("none", 0.5), ("srl", 0.0)):
+            for seed in (1, 2):
+                config = write_run(root, "gridworld/5", method, seed, [0.0, final_return]) / "config.yaml"
+                config.write_text(config.read_text().replace("  name: gridworld/5\n",
+                                                             f"  name: gridworld/5\n  reward_mode: {mode}\n"))
+    _, _, sparse = scores_of([tmp_path / "sparse"])
+    np.testing.assert_allclose(sparse["gridworld/5"]["none"], [0.5, 0.5])  # half the goal's return, not its best
+    _, _, varibad = scores_of([tmp_path / "varibad"])  # −0.1 per step off the goal, 1 on it: no fixed range
+    np.testing.assert_allclose(varibad["gridworld/5"]["none"], [1.0, 1.0])
+
+
 def test_cheetah_vel_pays_its_own_reward_so_its_bounds_are_the_runs_min_and_max(tmp_path):
     # −|v − v*| per step is at most 0: dm_control's [0, episode frames] would make every score negative.
     for seed, final_return in enumerate((-600, -400, -200)):

@@ -255,6 +255,9 @@ def task_bounds(runs: Sequence[Run], metric: str, normalize: str,
                                    f"maximum returns differ; compare runs of one episode length, or pass "
                                    f"--bounds {task}=LO:HI.")
             lo, hi = 0.0, float(lengths.pop())
+        elif task.startswith("gridworld/") and \
+                {r.settings.get("task.reward_mode") for r in runs if r.included and r.task == task} == {"sparse"}:
+            lo, hi = 0.0, 1.0  # 1 for reaching the goal, which ends the episode (in meta-RL, the rollout)
         else:
             values = pd.concat([r.evals[COLUMNS[metric]] for r in runs if r.included and r.task == task])
             lo, hi = float(values.min()), float(values.max())
