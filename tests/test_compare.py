@@ -262,15 +262,16 @@ def test_pairs_average_over_the_tasks_they_share_and_the_report_says_what_all_le
         write_run(tmp_path, "dmc/walker_run", "a", seed, [0, 100 + seed])
         write_run(tmp_path, "dmc/walker_run", "b", seed, [0, 101 + seed])
         write_run(tmp_path, "dmc/walker_run", "c", seed, [0, 500], extra="eval_policy: sample\n")
+        write_run(tmp_path, "dmc/walker_run", "d", seed, [0, 400])
     _, _, final = scores_of([tmp_path])
     poi = stats_poi(final)
     # cheetah: a always wins (1); walker: of the 9 pairs a wins 1 (102 > 101) and ties 2, so 2/9. c's single task
     # must not shrink a vs b's average to walker alone.
     assert poi.query("task == 'all' and x == 'a' and y == 'b'").value.item() == pytest.approx((1 + 2 / 9) / 2)
     md = compare([tmp_path], tmp_path / "out", reps=REPS)
-    assert "**dmc/cheetah_run is left out of `all`**: c has no runs on it." in md
+    assert "**dmc/cheetah_run is left out of `all`**: c, d have no runs on it." in md
     assert "**Fewer than 5 runs**" in md
-    assert "- **dmc/walker_run**: eval_policy (a: None | b: None | c: sample)" in md
+    assert "- **dmc/walker_run**: eval_policy (a: None | b: None | c: sample | d: None)" in md
 
 
 def test_raw_returns_of_several_tasks_get_no_across_task_rows(tmp_path):

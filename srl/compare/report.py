@@ -104,7 +104,8 @@ def _aggregate_section(table: pd.DataFrame, names: Sequence[str], digits: int, s
     methods = method_order(final)
     for task in sorted(set(final) - set(shared) if across_tasks and len(final) > 1 else ()):
         lacking = [m for m in methods if m not in final[task]]
-        notes.append(f"- **{task} is left out of `{ALL_TASKS}`**: {', '.join(lacking)} has no runs on it.")
+        notes.append(f"- **{task} is left out of `{ALL_TASKS}`**: {', '.join(lacking)} "
+                     f"{'has' if len(lacking) == 1 else 'have'} no runs on it.")
     few = [f"{task}/{m} ({len(s)})" for task, by_method in final.items() for m, s in by_method.items()
            if len(s) < FEW_RUNS]
     if few:
