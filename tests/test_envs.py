@@ -152,6 +152,9 @@ def test_list_command():
     out = subprocess.run([sys.executable, "-m", "srl.envs", "list", "adroit"], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.split() == ["adroit/pen", "adroit/hammer", "adroit/door",
                                                           "adroit/relocate"]
+    out = subprocess.run([sys.executable, "-m", "srl.envs", "list", "dmc"], capture_output=True, text=True)
+    assert out.stdout.splitlines()[-1] == \
+        "# meta-RL task families (meta.rollouts=N; README, Meta-RL): dmc/cheetah_vel, dmc/reacher_goal"
 
 
 @pytest.mark.parametrize("action,move", [((0.0, 0.0), "stay"), ((0.29, -0.29), "stay"), ((0.5, 0.2), "right"),

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from srl.envs.registry import SUITES, task_names
+from srl.envs.registry import SUITES, meta_task_names, task_names
 
 
 def main() -> None:
@@ -14,6 +14,12 @@ def main() -> None:
     args = parser.parse_args()
     if args.command == "list":
         print("\n".join(task_names(args.suite, meta=True)))
+        # One pattern for ML1's 50 families, listed one by one above.
+        families = dict.fromkeys("metaworld/ml1-<task>" if name.startswith("metaworld/ml1-") else name
+                                 for name in meta_task_names(args.suite))
+        families = [*families, *(["gridworld/<N>"] if args.suite in (None, "gridworld") else [])]
+        if families:
+            print(f"# meta-RL task families (meta.rollouts=N; README, Meta-RL): {', '.join(families)}")
         if args.suite in (None, "gym"):
             print("# gym/<id> also accepts any other registered Gymnasium id with a Box action space")
 
