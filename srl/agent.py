@@ -51,8 +51,17 @@ def keep_freed_memory() -> bool:
 
 
 def emulated_bf16_warning(precision: str, device: torch.device) -> str | None:
-    """A warning for precision=bf16 on an x86 CPU with neither AMX nor AVX512-BF16, else None."""
-    if precision != "bf16" or device.type != "cpu" or platform.machine().lower() not in ("x86_64", "amd64"):
+    """A warning for precision=bf16 where bf16 is emulated (an x86 CPU with neither AMX nor AVX512-BF16, a GPU before
+    Ampere), else None."""
+    if precision != "bf16":
+        return None
+    if device.type == "cuda":
+        if torch.cuda.is_bf16_supported(including_emulation=False):
+            return None
+        return ("precision=bf16, but this GPU has no native bf16 (that needs compute capability 8.0, Ampere, or "
+                "later), so torch emulates it, at no gain over fp32 (python -m srl.bench times both). Use "
+                "precision=fp32 here.")
+    if device.type != "cpu" or platform.machine().lower() not in ("x86_64", "amd64"):
         return None
     # torch.cpu's private probes are what inductor asks too; oneDNN without either unit converts bf16 to fp32 and
     # back around every kernel (an Ice Lake here: bf16 matmul 32 GFLOP/s against fp32's 272, updates 3.1x as long).

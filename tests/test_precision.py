@@ -175,17 +175,21 @@ def test_compile_is_refused_with_drm():
                     belief={"name": "none"}, imagine={"name": "none"}, compile=True)
 
 
-@pytest.mark.parametrize("amx, avx512_bf16, machine, device, warns", [
-    (False, False, "x86_64", "cpu", True),
-    (True, False, "x86_64", "cpu", False),
-    (False, True, "x86_64", "cpu", False),
-    (False, False, "aarch64", "cpu", False),  # no such probes there: nothing to say
-    (False, False, "x86_64", "cuda", False),
+@pytest.mark.parametrize("amx, avx512_bf16, machine, device, gpu_bf16, warns", [
+    (False, False, "x86_64", "cpu", True, True),
+    (True, False, "x86_64", "cpu", False, False),
+    (False, True, "x86_64", "cpu", False, False),
+    (False, False, "aarch64", "cpu", False, False),  # no such probes there: nothing to say
+    (False, False, "x86_64", "cuda", True, False),  # Ampere or later: the CPU's units do not matter
+    (True, True, "x86_64", "cuda", False, True),  # a V100: bf16 only emulated
 ])
-def test_bf16_on_a_cpu_without_amx_or_avx512_bf16_is_warned_of(monkeypatch, amx, avx512_bf16, machine, device, warns):
+def test_bf16_where_it_is_emulated_is_warned_of(monkeypatch, amx, avx512_bf16, machine, device, gpu_bf16, warns):
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
     monkeypatch.setattr(agent_module.platform, "machine", lambda: machine)
+    # Native support only: with emulation counted, torch says yes on any GPU.
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: gpu_bf16 or
+                        including_emulation)
     message = agent_module.emulated_bf16_warning("bf16", torch.device(device))
     assert (message is not None) == warns
     assert message is None or "precision=fp32" in message
