@@ -238,7 +238,7 @@ class Trainer:
                   "empty buffer, which changes the experiment (replay.save=true keeps it for a resume).",
                   file=sys.stderr)
         self._say(f"resumed from {payload['path']} at frame {self.frame} (episode {self.episode}, "
-                   f"{len(self.replay)} transitions in the replay)")
+                  f"{len(self.replay)} transitions in the replay)")
 
     def save(self) -> None:
         payload = {"agent": self.agent.state_dict(), "step": self.step, "episode": self.episode,
@@ -277,8 +277,8 @@ class Trainer:
             row.update(meta_eval_columns(summary, self.cfg.meta.rollouts))
         self.logger.log("eval", row)
         self._say(f"| eval  | F: {self.frame:>8} | S: {self.step:>7} | E: {self.episode:>5} "
-                   f"| R: {summary['episode_reward']:8.2f}" +
-                   (f" | SR: {summary['success_rate']:.2f}" if "success_rate" in summary else ""))
+                  f"| R: {summary['episode_reward']:8.2f}" +
+                  (f" | SR: {summary['success_rate']:.2f}" if "success_rate" in summary else ""))
 
     def _say(self, line: str) -> None:
         # One write per line: parallel sweep jobs share the console, and a separate newline could land after another
@@ -304,7 +304,7 @@ class Trainer:
         self._say(f"run {self.run_dir}: frame {self.frame} of {total_frames}")
         if total_frames <= cfg.agent.num_seed_frames:
             self._say(f"warning: num_train_frames={total_frames} is within agent.num_seed_frames="
-                       f"{cfg.agent.num_seed_frames}, so no update will run; lower agent.num_seed_frames to train.")
+                      f"{cfg.agent.num_seed_frames}, so no update will run; lower agent.num_seed_frames to train.")
         if self.step == 0 and self.last_eval_step < 0 and cfg.num_eval_episodes > 0:
             self.evaluate()
         # Evaluations and checkpoints happen at episode ends, so a resumed run starts a fresh episode. The next eval
@@ -312,7 +312,7 @@ class Trainer:
         next_eval = (max(self.last_eval_step, 0) // eval_every + 1) * eval_every
         next_ckpt = (self.step // ckpt_every + 1) * ckpt_every
         pending: dict[str, list[float]] = defaultdict(list)  # update metrics since the last episode's end
-        # disable=None: the bar only on a terminal; a redirected stderr (Slurm logs) would fill with its redraws. None
+        # disable=None: the bar only on a terminal; a redirected stderr (Slurm logs) would fill with its redraws. Off
         # in a sweep job (tagged), whose bar would redraw over its neighbours' on the shared terminal.
         bar = tqdm(total=total_frames, initial=self.frame, unit="frame", dynamic_ncols=True, smoothing=0.05,
                    disable=True if self.tag else None)
@@ -360,7 +360,7 @@ class Trainer:
                 self.evaluate()
             self.save()
             self._say(f"done: {self.frame} frames in {self.run_dir}; evaluate it with python eval.py "
-                       f"checkpoint={self.run_dir / CHECKPOINT}")
+                      f"checkpoint={self.run_dir / CHECKPOINT}")
         finally:
             stop.release()
             bar.close()
@@ -402,7 +402,7 @@ class Trainer:
                                        **{k: float(np.mean(v)) for k, v in pending.items()}})
             pending.clear()
         self._say(f"| train | F: {self.frame:>8} | S: {self.step:>7} | E: {self.episode:>5} "
-                   f"| R: {episode.reward:8.2f} | FPS: {fps:6.1f} | buffer: {len(self.replay)}")
+                  f"| R: {episode.reward:8.2f} | FPS: {fps:6.1f} | buffer: {len(self.replay)}")
 
     def _recover_env(self, error: Exception) -> np.ndarray:
         """Discard the partial episode, rebuild the env and start a new episode; stop at the MAX_ENV_FAULTS_IN_A_ROW-th
