@@ -63,12 +63,14 @@ def emulated_bf16_warning(precision: str, device: torch.device) -> str | None:
                 "precision=fp32 here.")
     if device.type != "cpu" or platform.machine().lower() not in ("x86_64", "amd64"):
         return None
-    # torch.cpu's private probes are what inductor asks too; oneDNN without either unit converts bf16 to fp32 and
-    # back around every kernel (an Ice Lake here: bf16 matmul 32 GFLOP/s against fp32's 272, updates 3.1x as long).
+    # torch.cpu's private probes are what inductor asks too. oneDNN without either unit converts bf16 to fp32 and
+    # back around every kernel (an Ice Lake here: bf16 matmul 32 GFLOP/s against fp32's 272, updates 3.1x as long);
+    # without AVX512 it has no bf16 kernels at all (an AMD Zen 3 here: matmul 1.4 against 186, batch-32 updates 14x).
     if torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported():
         return None
-    return ("precision=bf16, but this CPU has neither AMX nor AVX512-BF16, so bf16 is emulated: an update takes "
-            "about 3x as long as in fp32 (python -m srl.bench --quick times both here). Use precision=fp32 here.")
+    slower = "about 3x" if torch.cpu._is_avx512_supported() else "over 10x (no AVX512 either)"
+    return (f"precision=bf16, but this CPU has neither AMX nor AVX512-BF16, so bf16 is emulated: an update takes "
+            f"{slower} as long as in fp32 (python -m srl.bench --quick times both here). Use precision=fp32 here.")
 
 
 def make_adam(params: Iterable[Tensor], lr: float) -> torch.optim.Adam:

@@ -57,19 +57,26 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def matmul_peak(dtype: torch.dtype, device: str = "cpu", n: int = 2048, reps: int = 8) -> float:
-    """Best GFLOP/s of a square matmul in `dtype`: the ceiling the update is compared against."""
+def matmul_peak(dtype: torch.dtype, device: str = "cpu", n: int = 2048, reps: int = 8, budget_s: float = 0.5) -> float:
+    """Best GFLOP/s of a square matmul in `dtype`: the ceiling the update is compared against. Sizes double from 256
+    up to n while the next one's matmul is predicted to take under budget_s: on an AVX2-only CPU one emulated 2048²
+    bf16 matmul takes a minute."""
     dev = torch.device(device)
-    a, b = torch.randn(n, n, dtype=dtype, device=dev), torch.randn(n, n, dtype=dtype, device=dev)
-    a @ b
-    best = float("inf")
-    for _ in range(reps):
-        synchronize(dev)
-        start = time.perf_counter()
+    best_rate, size = 0.0, 256
+    while True:
+        a, b = torch.randn(size, size, dtype=dtype, device=dev), torch.randn(size, size, dtype=dtype, device=dev)
         a @ b
-        synchronize(dev)
-        best = min(best, time.perf_counter() - start)
-    return 2 * n**3 / best / 1e9
+        best = float("inf")
+        for _ in range(reps):
+            synchronize(dev)
+            start = time.perf_counter()
+            a @ b
+            synchronize(dev)
+            best = min(best, time.perf_counter() - start)
+        best_rate = max(best_rate, 2 * size**3 / best / 1e9)
+        if size >= n or 8 * best > budget_s:
+            return best_rate
+        size *= 2
 
 
 def _fused_conv_flops(x_shape, w_shape, _bias, _padding, _stride, _dilation, _groups, *args, out_shape=None,
@@ -405,7 +412,7 @@ def main() -> None:
     where = torch.cuda.get_device_name() if device == "cuda" else f"{torch.get_num_threads()} CPU threads"
     print(f"torch {torch.__version__}, {where}")
     peaks = {"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)}
-    print(f"matmul peak (2048², this run): fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
+    print(f"matmul peak (up to 2048², this run): fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
     if slow := emulated_bf16_warning("bf16", torch.device(device)):
         print(f"note: {slow}")
     e2e_precisions = e2e_precisions or [max(peaks, key=peaks.get)]  # --quick: the faster matmul of this run

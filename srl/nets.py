@@ -63,10 +63,16 @@ def _fused_conv_relu(x: Tensor, weight: Tensor, bias: Tensor, stride: int) -> Te
                                                    [None], "")
 
 
+# oneDNN's bf16 convolutions need AVX512 (or AVX-NE-CONVERT); an AVX2-only CPU (e.g. AMD Zen 3) runs bf16 through aten.
+_ONEDNN_BF16 = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
 def conv_relu(x: Tensor, weight: Tensor, bias: Tensor, stride: int) -> Tensor:
     """relu(conv2d(x, W, b, stride)) in x's dtype: fused by oneDNN on CPU, conv + in-place ReLU elsewhere."""
     weight, bias = weight.to(x.dtype), bias.to(x.dtype)
-    if x.device.type != "cpu" or not torch.backends.mkldnn.is_available():
+    fused = x.device.type == "cpu" and torch.backends.mkldnn.is_available() and (
+        x.dtype != torch.bfloat16 or _ONEDNN_BF16)
+    if not fused:
         # In place is safe: the convolution's backward needs its input and weight, not its output.
         return F.relu(F.conv2d(x, weight, bias, stride=stride), inplace=True)
     if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad):

@@ -19,6 +19,17 @@ def test_encoder_flops_match_the_conv_formula():
     assert counter.get_total_flops() == 2 * per_image
 
 
+def test_matmul_peak_stops_doubling_the_size_past_its_time_budget(monkeypatch):
+    # One emulated 2048² bf16 matmul takes a minute on an AVX2-only CPU: the peak must not wait for it.
+    sizes, randn = [], torch.randn
+    monkeypatch.setattr(torch, "randn", lambda n, m, **kw: sizes.append(n) or randn(n, m, **kw))
+    assert bench.matmul_peak(torch.float32, n=1024, reps=1, budget_s=0.0) > 0
+    assert sizes == [256, 256]
+    sizes.clear()
+    bench.matmul_peak(torch.float32, n=1024, reps=1, budget_s=1e9)
+    assert sizes == [256, 256, 512, 512, 1024, 1024]
+
+
 def test_time_updates_row_on_cpu():
     row = bench.time_updates("none", "fp32", batch_size=8, updates=2, warmup=1, device="cpu")
     assert 0 < row["min_s"] <= row["median_s"]

@@ -35,6 +35,34 @@ def test_fused_conv_relu_matches_conv_then_relu(stride):
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("onednn_bf16", [True, False])
+def test_bf16_conv_relu_runs_where_onednn_has_no_bf16(monkeypatch, onednn_bf16):
+    import srl.nets as nets
+
+    if onednn_bf16 and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        pytest.skip("this CPU's oneDNN has no bf16 convolution")
+    fused = nets._fused_conv_relu
+
+    def avx2_only(x, *args):  # what oneDNN does on an AVX2-only CPU (e.g. AMD Zen 3): a bf16 input is refused
+        if not onednn_bf16 and x.dtype == torch.bfloat16:
+            raise RuntimeError("mkldnn_convolution: bf16 path needs the cpu support avx512bw, avx512vl and avx512dq")
+        return fused(x, *args)
+
+    monkeypatch.setattr(nets, "_fused_conv_relu", avx2_only)
+    monkeypatch.setattr(nets, "_ONEDNN_BF16", onednn_bf16)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 9, 11, 11, generator=g).bfloat16().requires_grad_()
+    w = (0.2 * torch.randn(8, 9, 3, 3, generator=g)).requires_grad_()
+    b = torch.randn(8, generator=g).requires_grad_()
+    ours = conv_relu(x, w, b, 2)
+    ref = F.relu(F.conv2d(x.float(), w, b, stride=2))
+    assert ours.dtype == torch.bfloat16
+    torch.testing.assert_close(ours.float(), ref, rtol=2e-2, atol=2e-2)
+    grads = torch.autograd.grad(ours.float().sum(), (x, w, b))
+    for got, want in zip(grads, torch.autograd.grad(ref.sum(), (x, w, b))):
+        torch.testing.assert_close(got.float(), want.float(), rtol=3e-2, atol=3e-2)
+
+
 class ConvBackwardMasks(TorchDispatchMode):
     """Records the output mask (input, weight, bias) of every convolution_backward call."""
 
@@ -193,4 +221,8 @@ def test_bf16_where_it_is_emulated_is_warned_of(monkeypatch, amx, avx512_bf16, m
     message = agent_module.emulated_bf16_warning("bf16", torch.device(device))
     assert (message is not None) == warns
     assert message is None or "precision=fp32" in message
+    if device == "cpu" and warns:  # AVX512 alone emulates bf16 at about a third of fp32's speed; AVX2 far slower
+        for avx512, slower in ((True, "about 3x"), (False, "over 10x")):
+            monkeypatch.setattr(torch.cpu, "_is_avx512_supported", lambda: avx512)
+            assert slower in agent_module.emulated_bf16_warning("bf16", torch.device(device))
     assert agent_module.emulated_bf16_warning("fp32", torch.device(device)) is None
