@@ -25,7 +25,9 @@ def head_run(tmp_path_factory) -> Callable[[str], Path]:
     def get(name: str) -> Path:
         if name not in trained:
             run_dir = tmp_path_factory.mktemp(name) / "run"
-            result = run(str(ROOT / "train.py"), *TINY, *HEAD_RUNS[name], f"hydra.run.dir={run_dir}",
+            keys = {arg.partition("=")[0] for arg in HEAD_RUNS[name]}
+            tiny = [arg for arg in TINY if arg.partition("=")[0] not in keys]  # a run's own aux= replaces aux=none
+            result = run(str(ROOT / "train.py"), *tiny, *HEAD_RUNS[name], f"hydra.run.dir={run_dir}",
                          cwd=run_dir.parent)
             assert result.returncode == 0, result.stderr[-2000:]
             trained[name] = run_dir

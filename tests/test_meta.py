@@ -617,7 +617,8 @@ def test_meta_evaluation_reports_each_rollouts_length():
 # Every registered head trains; these add the imaginers and the heads' other modes.
 HEAD_RUNS = {name: [f"belief={name}"] for name, (_, head) in BELIEF_HEADS.items() if head is not None} | {
              "rl2": ["belief=gru", "belief.decoder=false"],
-             "gmm": ["belief=gmm", "belief.n_subtasks=4"], "gru-ldm": ["belief=gru", "imagine=ldm", "imagine.n_mix=3"],
+             "gmm": ["belief=gmm", "belief.n_subtasks=4"],
+             "gru-ldm": ["belief=gru", "imagine=ldm", "imagine.n_mix=3", "aux=srl"],
              "gmm-sdvt": ["belief=gmm", "belief.n_subtasks=4", "imagine=sdvt"],
              "drm-gru": ["agent=drm", "belief=gru", "agent.dormant_every=2"],
              "gru-ldm-state": ["belief=gru", "imagine=ldm", "imagine.collect=0.5", "belief.input=state"],
@@ -639,6 +640,7 @@ def test_each_head_trains_and_evaluates_per_rollout(tmp_path, head_run, name):
     assert ("belief/state_rec" in header) == ("belief.state_coef=1" in heads)
     if "imagine=ldm" in heads or "imagine=sdvt" in heads:
         assert "belief/imaginary_reward" in header
+    assert ("aux/" in header) == ("aux=srl" in heads)  # the issue's composition: aux=srl belief=gru imagine=ldm
     evals = (run_dir / "eval.csv").read_text().splitlines()
     assert {"test_return_r1", "test_return_r2", "train_success_r2", "test_never_solved"} <= set(evals[0].split(","))
     assert len(evals) == 3  # frame 0 and the end
