@@ -429,13 +429,13 @@ def main() -> None:
     print("\n| aux | precision | batch | compile | update s (median) | IQR s | vs none | vs eager | warm-up s "
           "| GFLOP/update | GFLOP/s | % of matmul peak | peak RSS MiB | peak device MiB |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    nan = float("nan")
     for r in rows:
         ratio = "–" if r["compiled"] else f"{overhead[r['precision']][r['aux']]:.2f}x"  # compiled: see vs eager
-        vs_eager = r["median_s"] / eager.get((r["aux"], r["precision"]), nan)
+        eager_s = eager.get((r["aux"], r["precision"]))  # none with --compile on
+        vs_eager = "–" if eager_s is None else f"{r['median_s'] / eager_s:.2f}x"
         device_mib = "–" if r["peak_device_mib"] is None else f"{r['peak_device_mib']:.0f}"
         print(f"| {r['aux']} | {r['precision']} | {r['batch']} | {'on' if r['compiled'] else 'off'} | "
-              f"{r['median_s']:.3f} | {r['iqr_s']:.3f} | {ratio} | {vs_eager:.2f}x | {r['warmup_s']:.1f} | "
+              f"{r['median_s']:.3f} | {r['iqr_s']:.3f} | {ratio} | {vs_eager} | {r['warmup_s']:.1f} | "
               f"{r['gflop']:.1f} | {r['gflops']:.0f} | {100 * r['gflops'] / peaks[r['precision']]:.0f}% | "
               f"{r['peak_rss_mib']:.0f} | {device_mib} |")
     ring = ReplayBuffer(ReplayConfig().capacity, (3, 84, 84), 6, frame_stack=3, nstep=3, discount=0.99)

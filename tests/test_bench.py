@@ -112,6 +112,24 @@ def test_quick_runs_end_to_end_in_the_precision_with_the_faster_matmul(monkeypat
     assert f"gridworld/7 batch 2 {faster} " in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("compile, cells", [("on", ["–"]), ("both", ["1.00x", "0.50x"])])
+def test_vs_eager_is_a_dash_without_an_eager_row(monkeypatch, capsys, compile, cells):
+    def isolated(function, **kw):
+        if function != "time_updates":
+            return {"none": 1.0}
+        return dict(aux="none", precision="fp32", batch=2, compiled=kw["compiled"], median_s=0.5 if kw["compiled"]
+                    else 1.0, iqr_s=0.0, warmup_s=0.0, gflop=1.0, gflops=1.0, peak_rss_mib=1.0, peak_device_mib=None)
+
+    monkeypatch.setattr(bench, "isolated", isolated)
+    monkeypatch.setattr(bench, "matmul_peak", lambda dtype, device: 100.0)
+    monkeypatch.setattr(bench, "keep_freed_memory", lambda: False)
+    monkeypatch.setattr(sys, "argv", ["srl.bench", "--compile", compile, "--precision", "fp32", "--aux", "none",
+                                      "--env-steps", "0", "--e2e-frames", "0"])
+    bench.main()
+    rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines() if line.startswith("| none | fp32")]
+    assert [row[7] for row in rows] == cells  # the "vs eager" column
+
+
 def test_env_bench_help_describes_it_and_runs_nothing():
     out = subprocess.run([sys.executable, "-m", "srl.envs.bench", "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "usage: python -m srl.envs.bench" in out.stdout
