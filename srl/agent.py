@@ -68,9 +68,10 @@ def emulated_bf16_warning(precision: str, device: torch.device) -> str | None:
     # without AVX512 it has no bf16 kernels at all (an AMD Zen 3 here: matmul 1.4 against 186, batch-32 updates 14x).
     if torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported():
         return None
-    slower = "about 3x" if torch.cpu._is_avx512_supported() else "over 10x (no AVX512 either)"
+    slower = "about 3x as long as in fp32" if torch.cpu._is_avx512_supported() else \
+        "over 10x as long as in fp32, as it has no AVX512 either"
     return (f"precision=bf16, but this CPU has neither AMX nor AVX512-BF16, so bf16 is emulated: an update takes "
-            f"{slower} as long as in fp32 (python -m srl.bench --quick times both here). Use precision=fp32 here.")
+            f"{slower} (python -m srl.bench --quick times both here). Use precision=fp32 here.")
 
 
 def make_adam(params: Iterable[Tensor], lr: float) -> torch.optim.Adam:
